@@ -1,0 +1,16 @@
+"""jaxfid: analytical flight-simulator fidelity assessment at Monte Carlo scale.
+
+The method is Hess & Siwakosit, "Assessment of Flight Simulator Fidelity in Multiaxis
+Tasks Including Visual Cue Quality", J. Aircraft 38(4), 2001.  Modules follow the
+paper's blocks: :mod:`notation`, :mod:`vehicle`, :mod:`motion`, :mod:`pilot`,
+:mod:`network`/:mod:`loop` (assembly), :mod:`hqsf`, :mod:`inverse`, :mod:`configs`,
+:mod:`discrete`, :mod:`visual_cue`, :mod:`rollout`, :mod:`metric`, :mod:`stability`,
+:mod:`remnant`, :mod:`calibrate`, :mod:`cli`.
+"""
+
+__version__ = "0.1.0"
+
+import jax as _jax
+
+# float64 is the reference precision of jaxfid (SPEC 11); float32 is a per-run option.
+_jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,60 @@
+"""Simulator motion systems (paper's Table 1; SPEC section 3).
+
+Each motion system is a linear filter W(s) per axis between the vehicle's motion and what
+the pilot feels.  ``perfect`` is W = 1 (flight), ``static`` is W = 0 (no motion at all).
+
+[R] Which signal each filter acts on: ``vertical`` on hddot, ``lateral`` on yddot, ``roll``
+on p (the row labels of Table 1), and the vestibular sensor itself is unity.
+"""
+
+from __future__ import annotations
+
+import control
+
+from .notation import parse
+
+__all__ = ["MOTION_KINDS", "AXES", "AXIS_SIGNAL", "TABLE1", "motion_filter", "check_kind"]
+
+MOTION_KINDS = ("perfect", "large", "small", "static")
+AXES = ("vertical", "lateral", "roll")
+#: [R] vehicle signal each motion axis acts on.
+AXIS_SIGNAL = {"vertical": "hddot", "lateral": "yddot", "roll": "p"}
+
+#: Table 1 of the paper, in shorthand.
+TABLE1 = {
+    "large": {
+        "vertical": "0.8(0)^2/[0.707,0.3]",
+        "lateral": "0.5(0)^2/[0.707,0.5]",
+        "roll": "0.4(0)^2/[0.707,0.5]",
+    },
+    "small": {
+        "vertical": "0.13(0)^2/[0.707,0.9]",
+        "lateral": "0.45(0)^2/[0.707,0.9]",
+        "roll": "0.25(0)/(0.81)",
+    },
+    "perfect": {a: "1" for a in AXES},
+    "static": {a: "0" for a in AXES},
+}
+
+
+def check_kind(kind: str) -> str:
+    if kind not in MOTION_KINDS:
+        raise ValueError(f"motion: unknown motion kind {kind!r}; expected one of {MOTION_KINDS}")
+    return kind
+
+
+def motion_filter(kind: str, axis: str, overrides: dict | None = None) -> control.TransferFunction:
+    """W(s) of motion system ``kind`` on ``axis``.
+
+    Parameters
+    ----------
+    kind : {'perfect', 'large', 'small', 'static'}
+    axis : {'vertical', 'lateral', 'roll'}
+    overrides : dict, optional
+        ``{axis: shorthand}`` replacing Table 1 entries (used by parameter sweeps).
+    """
+    check_kind(kind)
+    if axis not in AXES:
+        raise ValueError(f"motion: unknown axis {axis!r}; expected one of {AXES}")
+    text = (overrides or {}).get(axis, TABLE1[kind][axis])
+    return parse(text)
