@@ -55,11 +55,17 @@ def check_delay(name: str, value: float) -> float:
 
 def build_network(pilot: PilotParams, motion: str = "perfect", *, del_m: float = 0.0,
                   del_v: float = 0.0, motion_overrides: dict | None = None,
-                  vehicle=None) -> Network:
+                  vehicle=None, lateral: str = "two_cues") -> Network:
     """The block diagram of SPEC 4-5 (Fig. 10 of the paper) for one configuration.
 
     ``pilot`` must have numeric K_PF in both inner loops (see :func:`solved_pilot`).
+    ``lateral='two_cues'`` (default) forms phi_c from the separately cued y_e and ydot_e
+    (SPEC 5); ``'combined'`` applies Yp_y = K (s+z)/(s+p) to y_e alone -- the same linear
+    system when ydot_c = d/dt y_c and cues are off; used to build the plant P of the
+    inverse dynamics, whose inputs are y_c and h_c only.
     """
+    if lateral not in ("two_cues", "combined"):
+        raise ValueError(f"build_network: lateral must be 'two_cues' or 'combined', got {lateral!r}")
     check_kind(motion)
     check_delay("del_m", del_m)
     check_delay("del_v", del_v)
@@ -86,15 +92,21 @@ def build_network(pilot: PilotParams, motion: str = "perfect", *, del_m: float =
         els.append(static_block("blend", [[pilot.blend_visual, kb]], ["phi_v_hat", "yddot_felt"], ["phi_sensed"]))
         els.append(static_block("err.phi", [[1.0, -1.0]], ["phi_c", "phi_sensed"], ["phi_e"]))
         phi_err_used = "phi_e"
-    for s, c in (("y", "y_c"), ("ydot", "ydot_c"), ("h", "h_c"), ("hdot", "hdot_c")):
+    errs = (("y", "y_c"), ("ydot", "ydot_c"), ("h", "h_c"), ("hdot", "hdot_c"))
+    if lateral == "combined":
+        errs = errs[:1] + errs[2:]
+    for s, c in errs:
         els.append(static_block(f"err.{s}", [[1.0, -1.0]], [c, f"{s}_v"], [f"{s}_e"]))
-    for ch in ("y_e", "ydot_e", "h_e", "hdot_e"):
-        els.append(Cue(ch, ch, ch + "_hat", rate=CUE_CHANNELS[ch]))
+        els.append(Cue(f"{s}_e", f"{s}_e", f"{s}_e_hat", rate=CUE_CHANNELS[f"{s}_e"]))
     # outer loops
     o = pilot.outer
     zy, zd = (o.Yp_y_zero, 1.0) if not o.lateral_text_reading else (1.0, o.Yp_y_zero)
-    outer_y = control.ss([[-o.Yp_y_pole]], [[zy, zd]], [[o.Yp_y_gain]], [[0.0, 0.0]])
-    els.append(Lti("Yp_y", outer_y, ("y_e_hat", "ydot_e_hat"), ("phi_c",)))
+    if lateral == "combined":
+        outer_y = control.ss(control.tf([o.Yp_y_gain * zd, o.Yp_y_gain * zy], [1.0, o.Yp_y_pole]))
+        els.append(Lti("Yp_y", outer_y, ("y_e_hat",), ("phi_c",)))
+    else:
+        outer_y = control.ss([[-o.Yp_y_pole]], [[zy, zd]], [[o.Yp_y_gain]], [[0.0, 0.0]])
+        els.append(Lti("Yp_y", outer_y, ("y_e_hat", "ydot_e_hat"), ("phi_c",)))
     els.append(static_block("Yp_h", [[o.Yp_h]], ["h_e_hat"], ["hdot_c"]))
     # inner loops (structural model)
     for ax, err_hat, felt_sig in (("roll", phi_err_used, "p_felt"), ("heave", "hdot_e_hat", "hddot_felt")):
