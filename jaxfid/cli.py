@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--del-m", type=float, default=0.0, help="motion delay del_m, s")
     p.add_argument("--del-v", type=float, default=0.0, help="visual delay del_v, s")
     p.set_defaults(func=cmd_loops)
+    from .calibrate import register_cli as _register_calibrate
+    _register_calibrate(sub)
     return ap
 
 

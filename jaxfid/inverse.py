@@ -285,53 +285,38 @@ class Commands:
         return np.stack([self.y_c, self.ydot_c, self.h_c], axis=1)
 
 
-def _lsim(sys: control.StateSpace, u: np.ndarray, t: np.ndarray) -> np.ndarray:
-    out = scipy.signal.lsim((np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C), np.asarray(sys.D)), u, t - t[0])
-    return np.atleast_2d(out[1].T).T if out[1].ndim == 1 else out[1]
+def ydes_rate(t) -> np.ndarray:
+    """d/dt of Eq. 11 (zero outside 0..10 s; continuous, with two more continuous derivatives)."""
+    t = np.asarray(t, float)
+    k = 100.0 / 16.0
+    v = k * (-(3 * np.pi / 10) * np.sin(3 * np.pi * t / 10) + 9 * (np.pi / 10) * np.sin(np.pi * t / 10))
+    return np.where((t > 0) & (t < 10), v, 0.0)
 
 
-def _section_chain(zeros, poles, gain: float) -> control.StateSpace:
-    """gain * prod(s - z) / prod(s - p) as a series of first/second-order sections."""
-    def groups(roots):
-        roots = sorted(np.asarray(roots, complex), key=lambda r: (abs(r.imag) > 1e-9, r.real, r.imag))
-        out, used = [], [False] * len(roots)
-        for i, r in enumerate(roots):
-            if used[i]:
-                continue
-            used[i] = True
-            if abs(r.imag) <= 1e-9 * max(1.0, abs(r)):
-                out.append(np.array([1.0, -r.real]))
-            else:
-                j = min((k for k in range(len(roots)) if not used[k]), key=lambda k: abs(roots[k] - np.conj(r)))
-                used[j] = True
-                out.append(np.array([1.0, -2 * r.real, abs(r) ** 2]))
-        firsts = [g for g in out if g.size == 2]
-        seconds = [g for g in out if g.size == 3]
-        while len(firsts) >= 2:  # real factors paired into quadratics
-            seconds.append(np.polymul(firsts.pop(), firsts.pop()))
-        return seconds + firsts
-    nz, npl = groups(zeros), groups(poles)
-    if len(nz) > len(npl) or any(z.size > p.size for z, p in zip(nz, npl)):
-        raise ValueError("_section_chain: improper factor grouping")
-    secs = []
-    while nz or npl:
-        num = nz.pop(0) if nz else np.array([1.0])
-        den = npl.pop(0) if npl else np.array([1.0])
-        secs.append(control.ss(control.tf(num, den)))
-    sys = control.ss([], [], [], [[gain]])
-    for sec in secs:
-        sys = sec * sys
-    return sys
+def command_filter(q: np.ndarray, d: int, w_h: float) -> control.TransferFunction:
+    """f(s) = q(s) / (s/w_h + 1)^(d+1) (SPEC 7 step 6): proper, one pole more than needed."""
+    return control.tf(q, [1.0]) * control.tf([1.0], [1.0 / w_h, 1.0]) ** (d + 1)
 
 
-def command_filter(q: np.ndarray, d: int, w_h: float):
-    """f(s) = q(s)/(s/w_h + 1)^(d+1) and s f(s) (SPEC 7 step 6), as section chains."""
-    zq = np.roots(q)
-    poles = np.full(d + 1, -w_h)
-    k = q[0] * w_h ** (d + 1)
-    f = _section_chain(zq, poles, k)
-    fd = _section_chain(np.concatenate([zq, [0.0]]), poles, k)
-    return f, fd
+def _freq_solve(P: control.StateSpace, omega: np.ndarray, rhs_diag: np.ndarray, chunk: int = 2048) -> np.ndarray:
+    """P(j w)^-1 diag(rhs_diag(w)) for every w (shape (n_w, 2, 2))."""
+    A, B, C = (np.asarray(m, complex) for m in (P.A, P.B, P.C))
+    n = A.shape[0]
+    out = np.empty((omega.size, C.shape[0], B.shape[1]), complex)
+    eye = np.eye(n)
+    for i0 in range(0, omega.size, chunk):
+        w = omega[i0:i0 + chunk]
+        M = 1j * w[:, None, None] * eye[None] - A[None]
+        X = np.linalg.solve(M, np.broadcast_to(B, (w.size,) + B.shape))
+        Pw = C[None] @ X + np.asarray(P.D)[None]
+        out[i0:i0 + chunk] = np.linalg.solve(Pw, np.eye(Pw.shape[1])[None] * rhs_diag[i0:i0 + chunk, None, :])
+    return out
+
+
+def lp_at(design: "InverseDesign", w: float) -> np.ndarray:
+    s_ = 1j * np.array([w])
+    a_w = design.allpass(s_) if design.unstable_poles.size else np.ones_like(s_)
+    return np.stack([a_w / (s_ / design.w_h + 1) ** (di + 1) for di in design.d], axis=1)
 
 
 def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseDesign | None = None,
@@ -342,21 +327,31 @@ def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseD
     # generation grid: from -lead_in to the end plus the largest advance
     tg = -lead_in + dt * np.arange(steps + n_shift)
     yd = y_des(tg)
-    u_des = np.stack([yd, yd], axis=1)
-    Gr = design.G_reflected
-    fil = [command_filter(qi, di, design.w_h) for di, qi in zip(design.d, design.q)]
-    Fv = control.append(*[f for f, _ in fil])
-    # whole chain from the smooth y_des (the sampled v has sharp transients at t = 0, 10 s);
-    # S = G_r F is strictly proper, so d/dt of its output is the exact extra output
-    # C A x + C B u of the same realisation: ydot_c is exactly the rate of y_c.
-    S = Gr * Fv
-    A, B, C, D = (np.asarray(m, float) for m in (S.A, S.B, S.C, S.D))
-    if np.abs(D).max() > 0:
-        raise ValueError("command filter: G_r F must be strictly proper")
-    Sd = control.ss(A, B, np.vstack([C, C @ A]), np.vstack([D, C @ B]))
-    out = _lsim(Sd, u_des, tg)
-    cmd, cmd_d = out[:, :2], out[:, 2:]  # [y_c, h_c], [ydot_c, hdot_c]
-    pred = _lsim(design.P * S, u_des, tg)  # predicted y, h (nominal loop, Pade delays)
+    # c = G_r F y_des with G_r F = P^-1 diag(a(s) / (s/w_h + 1)^(d_i+1)) (Snell's P G_r =
+    # diag(a/q), F = diag(q/(s/w_h+1)^(d+1)); tested): evaluated in the frequency domain on
+    # a periodic grid long enough for every response to decay.  y_des = H(0)-part plus the
+    # response of (H(s) - H(0))/s to the compactly supported rate of y_des; ydot_c = H ydot_des.
+    n_fft = int(2 ** np.ceil(np.log2(tg.size + int(round(90.0 / dt)))))
+    rate = np.zeros(n_fft)
+    rate[:tg.size] = ydes_rate(tg)
+    R = np.fft.rfft(rate) * dt
+    omega = 2 * np.pi * np.fft.rfftfreq(n_fft, dt)
+    s_ = 1j * omega
+    a_w = design.allpass(s_) if design.unstable_poles.size else np.ones_like(s_)
+    lp = np.stack([a_w / (s_ / design.w_h + 1) ** (di + 1) for di in design.d], axis=1)  # (n_w, 2)
+    H = _freq_solve(design.P, omega, lp)  # (n_w, 2 cmds, 2 axes)
+    H0 = H[0]
+    Hm = np.empty_like(H)
+    Hm[1:] = (H[1:] - H0[None]) / s_[1:, None, None]
+    eps = 1e-6
+    Hm[0] = (_freq_solve(design.P, np.array([eps]), lp_at(design, eps))[0] - H0) / (1j * eps)
+    both = lambda M: np.fft.irfft(M @ np.ones(2) * R, n_fft)[:tg.size] / dt
+    cmd = np.stack([yd * H0[i].sum().real + both(Hm[:, i, :]) for i in range(2)], axis=1)
+    cmd_d = np.stack([both(H[:, i, :]) for i in range(2)], axis=1)
+    # predicted nominal response (P with Pade delays): y_i = a(s)/(s/w_h+1)^(d_i+1) y_des
+    pm = (lp - 1.0) / np.where(s_ == 0, 1.0, s_)[:, None]
+    pm[0] = (lp_at(design, eps)[0] - 1.0) / (1j * eps)
+    pred = np.stack([yd + np.fft.irfft(pm[:, i] * R, n_fft)[:tg.size] / dt for i in range(2)], axis=1)
     # advance per axis minimising the predicted tracking error over the run
     t_run = tg[:steps]
     shifts = []

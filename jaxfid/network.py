@@ -220,10 +220,12 @@ class Network:
 
     # -- assembly ----------------------------------------------------------------
     def lti_blocks(self, *, delays: str = "port", cues: str = "off", pade_order: int = 4,
-                   ts: float = 0.06, cue_filter=None) -> tuple[list[Lti], list[Port]]:
+                   ts: float = 0.06, cue_filter=None, zero_delays: str = "wire") -> tuple[list[Lti], list[Port]]:
         """Expand the network into LTI blocks and ports.
 
         delays : 'port' (left open), 'pade' (closed with a biproper Pade of ``pade_order``).
+        zero_delays : 'wire' (a zero delay becomes a connection) or 'port' (kept as a
+                 port, so that configurations with and without a delay share a layout).
         cues   : 'off' (a wire), 'port' (hold and multiplier ports, F(s) and the sum as LTI),
                  'hold_delay' (a ts/2 delay, handled like the delays, no noise).
         """
@@ -232,7 +234,7 @@ class Network:
             if isinstance(el, Lti):
                 blocks.append(el)
             elif isinstance(el, Delay):
-                if delays == "port" and el.tau > 0:
+                if delays == "port" and (el.tau > 0 or zero_delays == "port"):
                     ports.append(Port("delay", el.name, el.input, el.output, float(el.tau)))
                 elif delays == "pade" or el.tau <= 0:
                     blocks.append(_pade_block(el.name, el.tau, pade_order, el.input, el.output))

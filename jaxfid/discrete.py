@@ -1,0 +1,263 @@
+"""One discrete system per configuration: fused step matrix plus nonlinear elements (SPEC 11).
+
+The network of :func:`jaxfid.loop.build_network` is assembled into one LTI core whose
+inputs are the outputs of the nonlinear elements -- delay lines, sample-and-holds,
+noise multipliers -- plus the external commands, and whose outputs feed them.  The core
+is discretised exactly for inputs held over one step (ZOH, matrix exponential).
+
+Input vector order (fixed, shared by every configuration):
+``u = [write-first delay outputs, read-first delay outputs, held values, multiplier
+outputs, y_c, ydot_c, h_c]``.
+
+* *write-first* delay lines (visual del_v on phi, y, ydot, h, hdot; motion del_m on p,
+  yddot, hddot): their inputs have no feedthrough from ``u`` (vehicle state outputs), so
+  this step's input is known from the state before anything else and a delay of 0 steps
+  is allowed (write, then read).  Their next inputs are fused into the step matrix.
+* *read-first* lines (tau0 of each axis): inputs depend on this step's cue outputs;
+  delay >= 1 step (read, then write).
+* holds sample the current step (k mod N == 0), evaluated in levels fixed at build time
+  from the feedthrough graph (the hdot_e hold depends on the h_e hold through Yp_h = 1);
+  the build checks the graph is acyclic and names the cycle if not.
+
+Everything a configuration changes (matrices, delay lengths, dvar) is an *argument* of the
+compiled rollout; the :class:`Layout` (shapes, orders) is static.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import control
+import numpy as np
+import scipy.linalg
+
+from .configs import CHANNELS, SimConfig, whole_steps
+from .loop import build_network, solved_pilot
+from .pilot import PilotParams, nominal_pilot
+from dataclasses import replace
+
+__all__ = ["OUT_SIGNALS", "EXT_SIGNALS", "Layout", "DiscreteSystem", "DiscreteModel", "build_discrete",
+           "pilot_for", "stack_systems", "zoh"]
+
+#: Signals the rollout reads every step (reductions and records).
+OUT_SIGNALS = ("phi_c", "hdot_c", "u_m_roll", "u_m_heave", "y", "h", "phi", "delta_A", "delta_C", "phi_e", "hdot_e")
+EXT_SIGNALS = ("y_c", "ydot_c", "h_c")
+WRITE_FIRST_GROUPS = ("visual", "motion")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Static structure of a discrete system (hashable: a jit static argument)."""
+
+    n: int
+    wf_names: tuple
+    rf_names: tuple
+    hold_channels: tuple  # index into CHANNELS per hold
+    hold_levels: tuple  # tuple of tuples of hold indices
+    period: int  # steps per hold period (1 when there are no cues)
+    out_signals: tuple = OUT_SIGNALS
+    L_wf: int = 1
+    L_rf: int = 1
+
+    @property
+    def n_wf(self):
+        return len(self.wf_names)
+
+    @property
+    def n_rf(self):
+        return len(self.rf_names)
+
+    @property
+    def n_hold(self):
+        return len(self.hold_channels)
+
+    @property
+    def m(self):
+        return self.n_wf + self.n_rf + 2 * self.n_hold + len(EXT_SIGNALS)
+
+    @property
+    def n_out(self):
+        return len(self.out_signals)
+
+    def u_slices(self):
+        a = self.n_wf
+        b = a + self.n_rf
+        c = b + self.n_hold
+        d = c + self.n_hold
+        return slice(0, a), slice(a, b), slice(b, c), slice(c, d), slice(d, d + len(EXT_SIGNALS))
+
+
+class DiscreteSystem(NamedTuple):
+    """Arrays of one (or, stacked, several) discrete systems.
+
+    ``[x, u] @ M = [x_next, wf_in_next, rf_in, outputs]``; ``[x, u] @ Mh[l]`` are the
+    inputs of the holds of level l.
+    """
+
+    M: np.ndarray
+    Mh: tuple
+    n_wf: np.ndarray  # steps per write-first line (>= 0)
+    n_rf: np.ndarray  # steps per read-first line (>= 1)
+    dvar: np.ndarray  # per hold
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float):
+    """Exact discretisation for inputs held over one step: expm([[A, B], [0, 0]] dt)."""
+    n, m = B.shape
+    Z = np.zeros((n + m, n + m))
+    Z[:n, :n] = A
+    Z[:n, n:] = B
+    E = scipy.linalg.expm(Z * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+@functools.lru_cache(maxsize=16)
+def pilot_for(heave_yfs: str, roll_cue_on: str, lateral_text_reading: bool, tau0: float) -> PilotParams:
+    """The frozen nominal pilot (K_PF solved) for a set of model switches."""
+    p = nominal_pilot(heave_yfs, roll_cue_on=roll_cue_on, tau0=tau0)
+    p = replace(p, outer=replace(p.outer, lateral_text_reading=lateral_text_reading))
+    return solved_pilot(p)
+
+
+def config_pilot(cfg: SimConfig) -> PilotParams:
+    return pilot_for(cfg.heave_yfs, cfg.roll_cue_on, cfg.lateral_text_reading, cfg.tau0)
+
+
+@dataclass
+class DiscreteModel:
+    """A configuration's discrete system in numpy, with what stability analysis needs."""
+
+    cfg: SimConfig
+    layout: Layout
+    Ad: np.ndarray
+    Bd: np.ndarray
+    C: np.ndarray  # rows: every signal of the core
+    D: np.ndarray  # columns in the fixed u order
+    signals: list
+    wf_in_rows: list
+    rf_in_rows: list
+    hold_in_rows: list
+    out_rows: list
+    n_wf: np.ndarray
+    n_rf: np.ndarray
+    dvar: np.ndarray
+
+    def system(self, n_pad: int | None = None, L_wf: int | None = None, L_rf: int | None = None) -> DiscreteSystem:
+        """Fused arrays, states zero-padded to ``n_pad`` (padded states stay zero)."""
+        lay = self.layout
+        n = lay.n
+        N = n if n_pad is None else n_pad
+        if N < n:
+            raise ValueError("n_pad smaller than the system's state count")
+        m = lay.m
+        Cw = self.C[self.wf_in_rows]
+        Dw = self.D[self.wf_in_rows]
+        if np.abs(Dw).max(initial=0) > 0:
+            bad = [self.signals[r] for r, row in zip(self.wf_in_rows, Dw) if np.abs(row).max() > 0]
+            raise ValueError(f"discrete: write-first delay inputs {bad} have feedthrough")
+        Crf, Drf = self.C[self.rf_in_rows], self.D[self.rf_in_rows]
+        Co, Do = self.C[self.out_rows], self.D[self.out_rows]
+        top = np.zeros((N, N + lay.n_wf + lay.n_rf + lay.n_out))
+        bot = np.zeros((m, N + lay.n_wf + lay.n_rf + lay.n_out))
+        top[:n, :n] = self.Ad.T
+        bot[:, :n] = self.Bd.T
+        c0 = N
+        top[:n, c0:c0 + lay.n_wf] = (Cw @ self.Ad).T
+        bot[:, c0:c0 + lay.n_wf] = (Cw @ self.Bd).T
+        c0 += lay.n_wf
+        top[:n, c0:c0 + lay.n_rf] = Crf.T
+        bot[:, c0:c0 + lay.n_rf] = Drf.T
+        c0 += lay.n_rf
+        top[:n, c0:] = Co.T
+        bot[:, c0:] = Do.T
+        M = np.vstack([top, bot])
+        Mh = []
+        for lev in lay.hold_levels:
+            rows = [self.hold_in_rows[i] for i in lev]
+            t = np.zeros((N, len(rows)))
+            t[:n] = self.C[rows].T
+            Mh.append(np.vstack([t, self.D[rows].T]))
+        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy())
+
+
+def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> DiscreteModel:
+    """The discrete system of ``cfg`` (pilot default: the frozen nominal one)."""
+    pilot = pilot or config_pilot(cfg)
+    dt = cfg.dt
+    net = build_network(pilot, cfg.motion, del_m=cfg.del_m, del_v=cfg.del_v,
+                        motion_overrides=dict(cfg.motion_overrides) or None)
+    Fw = control.tf([cfg.w_f], [1.0, cfg.w_f])
+    core = net.core(delays="port", cues="port" if cfg.cues else "off", cue_filter=Fw, zero_delays="port")
+    delays = [p for p in core.ports if p.kind == "delay"]
+    groups = {e.name: e.group for e in net.delays}
+    wf = [p for p in delays if groups[p.name] in WRITE_FIRST_GROUPS]
+    rf = [p for p in delays if groups[p.name] not in WRITE_FIRST_GROUPS]
+    holds = [p for p in core.ports if p.kind == "hold"]
+    mults = {p.param: p for p in core.ports if p.kind == "mult"}
+    order = [p.output for p in wf] + [p.output for p in rf] + [p.output for p in holds] + \
+            [mults[h.param].output for h in holds] + list(EXT_SIGNALS)
+    missing = [s for s in EXT_SIGNALS if s not in core.inputs]
+    if missing:
+        raise ValueError(f"discrete: the network has no external input {missing}")
+    cols = [core.input_index(s) for s in order]
+    if len(cols) != len(core.inputs):
+        raise ValueError("discrete: unexpected core inputs " + str(sorted(set(core.inputs) - set(order))))
+    B = core.B[:, cols]
+    D = core.D[:, cols]
+    Ad, Bd = zoh(core.A, B, dt)
+    n_wf = np.array([whole_steps(p.name, p.param, dt) for p in wf], dtype=np.int32)
+    n_rf = np.array([whole_steps(p.name, p.param, dt, minimum=1) for p in rf], dtype=np.int32)
+    # hold levels from the feedthrough graph: hold i depends on hold j if D[in_i, held_j or mult_j] != 0
+    nh = len(holds)
+    _, _, s_held, s_mult, _ = Layout(0, tuple(p.name for p in wf), tuple(p.name for p in rf), (0,) * nh, (), 1).u_slices()
+    hold_in_rows = [core.index(h.input) for h in holds]
+    dep = np.zeros((nh, nh), bool)
+    for i, r in enumerate(hold_in_rows):
+        dep[i] = (np.abs(D[r, s_held]) > 0) | (np.abs(D[r, s_mult]) > 0)
+    levels, placed = [], set()
+    while len(placed) < nh:
+        lev = [i for i in range(nh) if i not in placed and all(j in placed for j in np.nonzero(dep[i])[0])]
+        if not lev:
+            cyc = [holds[i].name for i in range(nh) if i not in placed]
+            raise ValueError(f"discrete: feedthrough cycle among the cue holds {cyc}")
+        levels.append(tuple(lev))
+        placed.update(lev)
+    chan = tuple(CHANNELS.index(h.param) for h in holds)
+    dv = cfg.effective_dvar()
+    layout = Layout(
+        n=core.A.shape[0], wf_names=tuple(p.name for p in wf), rf_names=tuple(p.name for p in rf),
+        hold_channels=chan, hold_levels=tuple(levels), period=cfg.n_hold if cfg.cues else 1,
+        L_wf=int(n_wf.max(initial=0)) + 1, L_rf=int(n_rf.max(initial=1)),
+    )
+    return DiscreteModel(
+        cfg, layout, Ad, Bd, core.C, D, core.signals,
+        [core.index(p.input) for p in wf], [core.index(p.input) for p in rf], hold_in_rows,
+        [core.index(s) for s in OUT_SIGNALS], n_wf, n_rf, np.array([dv[c] for c in chan], float),
+    )
+
+
+def stack_systems(models: list[DiscreteModel]):
+    """Pad and stack several configurations of one layout for a vmapped rollout.
+
+    Returns ``(layout, DiscreteSystem)`` whose arrays have a leading configuration axis.
+    """
+    lay0 = models[0].layout
+    for md in models[1:]:
+        l = md.layout
+        if (l.wf_names, l.rf_names, l.hold_channels, l.hold_levels, l.period) != \
+           (lay0.wf_names, lay0.rf_names, lay0.hold_channels, lay0.hold_levels, lay0.period):
+            raise ValueError(f"stack_systems: configuration {md.cfg.name!r} has a different layout from {models[0].cfg.name!r}")
+    n = max(md.layout.n for md in models)
+    L_wf = max(md.layout.L_wf for md in models)
+    L_rf = max(md.layout.L_rf for md in models)
+    systems = [md.system(n) for md in models]
+    stacked = DiscreteSystem(
+        np.stack([s.M for s in systems]),
+        tuple(np.stack([s.Mh[i] for s in systems]) for i in range(len(lay0.hold_levels))),
+        np.stack([s.n_wf for s in systems]), np.stack([s.n_rf for s in systems]),
+        np.stack([s.dvar for s in systems]),
+    )
+    layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf)
+    return layout, stacked
