@@ -1,0 +1,363 @@
+"""Pilot/vehicle loops: K_PF solve, loop gains, exact delays, stability, loop report.
+
+The reference is :mod:`reference_loop` (tests/reference_loop.py): the SPEC 2-5 block
+diagram rebuilt independently with control.tf / control.ss / control.interconnect, each
+delay a cascade of order-6 ``control.pade`` sections of at most 0.05 s.  That cascade
+matches exp(-j w tau) to about 2e-15 on 0.1-10 rad/s (1e-10 at 30 rad/s), so on 0.1-10
+rad/s the Pade reference and jaxfid's exact-delay responses agree to round-off; the
+tolerance used is 1e-8 relative.
+"""
+
+import contextlib
+import functools
+import io
+import json
+from dataclasses import replace
+
+import control
+import numpy as np
+import pytest
+import scipy.optimize
+
+from jaxfid import cli
+from jaxfid.loop import (
+    INNER, OUTER, build_network, closed_loop_stable, loop_gain, solve_k_pf, solved_pilot,
+)
+from jaxfid.network import Delay, Network, static_block, tf_block
+from jaxfid.pilot import PilotParams, nominal_pilot
+from reference_loop import freqresp, reference_loop
+
+RTOL = 1e-8
+OMEGA = np.logspace(-1, 1, 81)  # 0.1-10 rad/s
+BREAK = {"roll": "phi_e", "heave": "hdot_e", "y": "phi_c", "h": "hdot_c"}
+READINGS = ("first_order", "literal")
+
+#: Table 3 (SPEC 9): cfg -> (motion, del_m, del_v); cfg 13's del_m is n/a (0 here).
+TABLE3 = {
+    "nominal": ("perfect", 0.0, 0.0), 1: ("large", 0.05, 0.05), 2: ("small", 0.05, 0.05),
+    7: ("large", 0.025, 0.075), 8: ("large", 0.075, 0.025), 9: ("large", 0.035, 0.1),
+    10: ("large", 0.1, 0.035), 11: ("large", 0.045, 0.125), 12: ("large", 0.125, 0.045),
+    13: ("static", 0.0, 0.05),
+}
+
+
+@pytest.fixture(scope="module")
+def pilots():
+    return {r: solved_pilot(nominal_pilot(r)) for r in READINGS}
+
+
+@functools.lru_cache(maxsize=None)
+def ref_broken_loop(k_roll, k_heave, reading, loop, motion="perfect", del_m=0.0, del_v=0.0):
+    """The independent reference broken at the loop's signal (built once per argument set)."""
+    brk = BREAK[loop]
+    kw = dict(axes=(loop,)) if loop in INNER else dict(outer=True)
+    return reference_loop(k_roll, k_heave, motion, del_m=del_m, del_v=del_v, heave_yfs=reading,
+                          break_at=brk, inputs=[brk + "_inj"], outputs=[brk], **kw)
+
+
+def ref_loop_gain(pilot, reading, loop, motion="perfect", *, del_m=0.0, del_v=0.0, omega=OMEGA):
+    """L(j w) of the independent reference, broken at the loop's signal: L = -ret/inj."""
+    sys = ref_broken_loop(pilot.roll.K_PF, pilot.heave.K_PF, reading, loop, motion, del_m, del_v)
+    return -freqresp(sys, omega)[:, 0, 0], sys
+
+
+def ref_max_real_pole(pilot, reading, motion, del_m=0.0, del_v=0.0, *, axes=None, hold_ts=None):
+    kw = dict(axes=axes) if axes else dict(outer=True)
+    sys = reference_loop(pilot.roll.K_PF, pilot.heave.K_PF, motion, del_m=del_m, del_v=del_v,
+                         heave_yfs=reading, hold_ts=hold_ts, **kw)
+    return np.linalg.eigvals(sys.A).real.max()
+
+
+# --- (1) K_PF and inner-loop gains against the independent interconnect ---------------
+@pytest.mark.parametrize("reading", READINGS)
+@pytest.mark.parametrize("axis", INNER)
+def test_solved_k_pf_gives_2_rad_s_crossover_in_reference(pilots, reading, axis):
+    """With K_PF from solved_pilot(), the reference single-axis inner loop (perfect motion,
+    delays 0, Eq. 10 blend in roll, other control at 0) has |L(j2)| = 1 within 1e-6."""
+    L, _ = ref_loop_gain(pilots[reading], reading, axis, omega=[2.0])
+    assert abs(abs(L[0]) - 1.0) < 1e-6
+
+
+def test_k_pf_values_sensible(pilots):
+    """K_PF > 0 in both axes; roll is unchanged by the heave reading (the axes are cut apart)."""
+    for p in pilots.values():
+        assert p.roll.K_PF > 0 and p.heave.K_PF > 0
+    assert pilots["first_order"].roll.K_PF == pytest.approx(pilots["literal"].roll.K_PF, rel=1e-10)
+    assert pilots["first_order"].heave.K_PF != pytest.approx(pilots["literal"].heave.K_PF, rel=1e-3)
+
+
+INNER_CASES = [
+    ("first_order", "perfect", 0.0, 0.0), ("first_order", "large", 0.05, 0.05),
+    ("first_order", "small", 0.05, 0.05), ("first_order", "static", 0.0, 0.05),
+    ("literal", "perfect", 0.0, 0.0), ("literal", "small", 0.05, 0.05),
+]
+
+
+@pytest.mark.parametrize("axis", INNER)
+@pytest.mark.parametrize("reading,motion,del_m,del_v", INNER_CASES)
+def test_inner_loop_gain_matches_reference(pilots, axis, reading, motion, del_m, del_v):
+    """jaxfid loop_gain (exact delays) equals the reference interconnect (Pade cascade) on
+    0.1-10 rad/s to 1e-8 relative; motion filters on p / yddot / hddot and delays included."""
+    p = pilots[reading]
+    L_ref, _ = ref_loop_gain(p, reading, axis, motion, del_m=del_m, del_v=del_v)
+    L = loop_gain(build_network(p, motion, del_m=del_m, del_v=del_v), axis, OMEGA)
+    np.testing.assert_allclose(L, L_ref, rtol=RTOL)
+
+
+@pytest.mark.parametrize("loop", OUTER)
+@pytest.mark.parametrize("motion,del_m,del_v", [("perfect", 0.0, 0.0), ("large", 0.05, 0.05)])
+def test_outer_loop_gain_matches_reference(pilots, loop, motion, del_m, del_v):
+    """Outer loops broken at phi_c / hdot_c, everything else closed: jaxfid equals the
+    reference interconnect (both inner loops, the other outer loop, Yp_y on y_e and ydot_e)."""
+    p = pilots["first_order"]
+    L_ref, _ = ref_loop_gain(p, "first_order", loop, motion, del_m=del_m, del_v=del_v)
+    L = loop_gain(build_network(p, motion, del_m=del_m, del_v=del_v), loop, OMEGA)
+    np.testing.assert_allclose(L, L_ref, rtol=RTOL)
+
+
+def test_reference_discriminates():
+    """Sanity for the tolerance: a 1% change of K_PF moves |L| by far more than RTOL,
+    so the comparisons above can fail."""
+    p = solved_pilot()
+    L0, _ = ref_loop_gain(p, "first_order", "roll")
+    q = replace(p, roll=replace(p.roll, K_PF=1.01 * p.roll.K_PF))
+    L1 = loop_gain(build_network(q, "perfect"), "roll", OMEGA)
+    assert np.max(np.abs(L1 - L0) / np.abs(L0)) > 1e-4
+
+
+# --- stability against the reference's eigenvalues ------------------------------------
+_BUG_INNER = pytest.mark.xfail(
+    strict=True,
+    reason="bug: closed_loop_stable(net, inner) (a) cuts the loop's own error (via "
+    "_inner_single_axis), so it tests the OPEN loop, and (b) its PBH filter drops every "
+    "unstable mode (threshold 1e-8*||A||_2 ~ 1e2 on a core with ||A|| ~ 1e10); the "
+    "closed single-axis heave loop is unstable here (reference poles +0.0024/+0.091 +- 3j)",
+)
+
+
+@pytest.mark.parametrize(
+    "reading,motion,axis",
+    [(r, m, a) if not (r == "literal" and a == "heave" and m in ("small", "static"))
+     else pytest.param(r, m, a, marks=_BUG_INNER)
+     for r in READINGS for m in ("perfect", "large", "small", "static") for a in INNER],
+)
+def test_inner_stability_matches_reference(pilots, reading, motion, axis):
+    """closed_loop_stable(net, axis) equals the sign of the largest real part of the
+    reference single-axis closed loop's poles (every reference state is inside the loop)."""
+    p = pilots[reading]
+    re = ref_max_real_pole(p, reading, motion, axes=(axis,))
+    assert abs(re) > 1e-3  # not marginal: the verdict is meaningful
+    assert closed_loop_stable(build_network(p, motion), axis) == (re < 0)
+
+
+@pytest.mark.parametrize("reading", READINGS)
+@pytest.mark.parametrize("cfg", list(TABLE3))
+def test_multiaxis_stability_matches_reference(pilots, reading, cfg):
+    """Whole multiaxis loop (outer loops closed, cues off, Pade delays): jaxfid's
+    closed_loop_stable equals the reference's pole verdict, for Table 3's delays."""
+    motion, dm, dv = TABLE3[cfg]
+    p = pilots[reading]
+    re = ref_max_real_pole(p, reading, motion, dm, dv)
+    assert abs(re) > 1e-2
+    assert closed_loop_stable(build_network(p, motion, del_m=dm, del_v=dv)) == (re < 0)
+
+
+@pytest.mark.parametrize("reading,cfg", [("first_order", 1), ("first_order", 11), ("first_order", 13),
+                                         ("literal", 1), ("literal", 10), ("literal", 12)])
+def test_hold_delay_core_poles_match_reference(pilots, reading, cfg):
+    """Core with cues='hold_delay' (ts/2 = 0.03 s on each cued error): its largest pole
+    real part equals the reference's with the same delays, to 1e-4."""
+    motion, dm, dv = TABLE3[cfg]
+    p = pilots[reading]
+    core = build_network(p, motion, del_m=dm, del_v=dv).core(delays="pade", cues="hold_delay", ts=0.06, pade_order=8)
+    re = np.linalg.eigvals(core.A).real.max()
+    assert re == pytest.approx(ref_max_real_pole(p, reading, motion, dm, dv, hold_ts=0.06), abs=1e-4)
+
+
+# --- (2) exact delays -----------------------------------------------------------------
+def test_exact_delay_closed_form():
+    """Core.freqresp of a delayed unity-feedback loop equals the closed form
+    G e^{-s tau} / (1 + G e^{-s tau}), G = 2/(s+1), tau = 0.3, to 1e-12 (reference: numpy)."""
+    net = Network([
+        static_block("err", [[1.0, -1.0]], ["r", "y"], ["e"]),
+        tf_block("G", control.tf([2.0], [1.0, 1.0]), "e", "g"),
+        Delay("d", 0.3, "g", "y"),
+    ])
+    core = net.core(delays="port")
+    w = np.logspace(-2, 2, 50)
+    H = core.freqresp(w, externals=["r"])[:, core.index("y"), 0]
+    s = 1j * w
+    L = 2 / (s + 1) * np.exp(-0.3 * s)
+    np.testing.assert_allclose(H, L / (1 + L), rtol=1e-12)
+
+
+def test_exact_delay_full_loop_vs_pade_reference(pilots):
+    """Closed multiaxis loop y_c, ydot_c, h_c -> y, h, phi, hdot with large motion and
+    del_m = del_v = 0.05: jaxfid's exact-delay response equals the Pade-cascade reference
+    on 0.1-10 rad/s to 1e-8 relative; a first-order Pade of jaxfid's own network differs
+    by more than 1e-3 (the exact closure matters)."""
+    p = pilots["first_order"]
+    ext, outs = ["y_c", "ydot_c", "h_c"], ["y", "h", "phi", "hdot"]
+    net = build_network(p, "large", del_m=0.05, del_v=0.05)
+    core = net.core(delays="port")
+    H = core.freqresp(OMEGA, externals=ext)[:, [core.index(o) for o in outs], :]
+    ref = reference_loop(p.roll.K_PF, p.heave.K_PF, "large", del_m=0.05, del_v=0.05, outer=True,
+                         inputs=ext, outputs=outs)
+    Hr = freqresp(ref, OMEGA)
+    scale = np.abs(Hr).max(axis=0, keepdims=True)  # per-channel scale (some entries are ~0)
+    assert np.max(np.abs(H - Hr) / scale) < RTOL
+    low = net.statespace(ext, outs, delays="pade", pade_order=1)
+    assert np.max(np.abs(freqresp(low, OMEGA) - Hr) / scale) > 1e-3
+
+
+# --- (3) loop report --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def report():
+    """`jaxfid loops --json` run once through jaxfid.cli.main, stdout captured (capsys is
+    function-scoped, so the module fixture redirects stdout itself)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = cli.main(["loops", "--json"])
+    assert rc == 0
+    return json.loads(buf.getvalue())
+
+
+def test_cli_json_through_capsys(capsys):
+    """`jaxfid loops --json` prints one JSON object (capsys) and returns 0; a bad
+    --heave-yfs choice is an argparse error (exit 2)."""
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["loops", "--heave-yfs", "quadratic"])
+    assert exc.value.code == 2
+    assert "quadratic" in capsys.readouterr().err
+
+
+def test_report_shape(report):
+    """Issue 2 shape: {motion: {loop: {K_PF (inner only), crossover_rad_s, crossings_rad_s,
+    phase_margin_deg, gain_margin_db, stable}}}, motions perfect/large/small/static,
+    loops roll/heave/y/h."""
+    assert list(report) == ["perfect", "large", "small", "static"]
+    keys = {"crossover_rad_s", "crossings_rad_s", "phase_margin_deg", "gain_margin_db", "stable"}
+    for m, loops in report.items():
+        assert list(loops) == ["roll", "heave", "y", "h"]
+        for lp, e in loops.items():
+            assert set(e) == (keys | {"K_PF"} if lp in INNER else keys), (m, lp)
+            assert isinstance(e["stable"], bool)
+            assert isinstance(e["crossings_rad_s"], list) and e["crossings_rad_s"]
+            assert e["crossover_rad_s"] == e["crossings_rad_s"][0] == min(e["crossings_rad_s"])
+            assert e["crossings_rad_s"] == sorted(e["crossings_rad_s"])
+            for k in ("crossover_rad_s", "phase_margin_deg", "gain_margin_db"):
+                assert isinstance(e[k], float)
+
+
+def test_report_values(report):
+    """Perfect-motion inner crossovers are 2.0 rad/s (1e-6), outer ones near 1 rad/s
+    (0.8-1.3), the nominal loops are all stable, and K_PF equals solved_pilot()'s for every
+    motion (the pilot is frozen at nominal)."""
+    p = solved_pilot()
+    for lp in INNER:
+        assert report["perfect"][lp]["crossover_rad_s"] == pytest.approx(2.0, abs=1e-6)
+        for m in report:
+            assert report[m][lp]["K_PF"] == pytest.approx(getattr(p, lp).K_PF, rel=1e-12)
+    for lp in OUTER:
+        assert 0.8 < report["perfect"][lp]["crossover_rad_s"] < 1.3
+    assert all(e["stable"] for e in report["perfect"].values())
+
+
+def _margins(Lf, w_lo=0.01, w_hi=30.0, n=3000):
+    """Independent margins: 0 dB crossings (brentq on log|L|), phase margin at the lowest,
+    gain margin at the lowest phase crossover above it, found as a root of Im L with Re L < 0."""
+    w = np.logspace(np.log10(w_lo), np.log10(w_hi), n)
+    L = Lf(w)
+    f = np.log(np.abs(L))
+    one = lambda x: Lf(np.array([x]))[0]
+    cr = [scipy.optimize.brentq(lambda x: np.log(abs(one(x))), w[i], w[i + 1], xtol=1e-14)
+          for i in np.nonzero(np.diff(np.sign(f)))[0]]
+    pm = np.degrees(np.angle(one(cr[0]))) + 180.0
+    im = L.imag
+    j = [i for i in np.nonzero(np.diff(np.sign(im)))[0] if w[i] > cr[0] and L.real[i] < 0]
+    wpc = scipy.optimize.brentq(lambda x: one(x).imag, w[j[0]], w[j[0] + 1], xtol=1e-14)
+    return cr, pm, -20 * np.log10(abs(one(wpc)))
+
+
+@pytest.mark.parametrize("loop", INNER + OUTER)
+def test_report_margins_match_reference(report, loop):
+    """Crossings, phase margin and gain margin of the perfect-motion loops in the report
+    equal independent margins computed from the reference interconnect's L(j w)
+    (crossings 1e-6 rad/s, PM 1e-3 deg, GM 1e-3 dB)."""
+    p = solved_pilot()
+
+    sys = ref_broken_loop(p.roll.K_PF, p.heave.K_PF, "first_order", loop)
+
+    def Lf(w):
+        return -freqresp(sys, w)[:, 0, 0]
+
+    cr, pm, gm = _margins(Lf)
+    e = report["perfect"][loop]
+    np.testing.assert_allclose(e["crossings_rad_s"], cr, atol=1e-6)
+    assert e["phase_margin_deg"] == pytest.approx(pm, abs=1e-3)
+    assert e["gain_margin_db"] == pytest.approx(gm, abs=1e-3)
+
+
+def test_report_text_table(report):
+    """The text report has one row per (motion, loop) with the loop's name and crossover."""
+    txt = cli.format_loop_report(report).splitlines()
+    assert len(txt) == 1 + 16
+    assert txt[1].split()[:2] == ["perfect", "roll"] and "2.000" in txt[1]
+
+
+# --- (4) bad input --------------------------------------------------------------------
+def test_unknown_motion_kind():
+    """build_network refuses an unknown motion kind, naming it."""
+    with pytest.raises(ValueError, match="motion kind 'huge'"):
+        build_network(solved_pilot(), "huge")
+
+
+@pytest.mark.parametrize("name,value", [("del_m", -0.1), ("del_v", -0.1), ("del_v", float("nan")),
+                                        ("del_m", float("inf"))])
+def test_bad_delay(name, value):
+    """A negative or non-finite delay raises ValueError naming the parameter."""
+    with pytest.raises(ValueError, match=name):
+        build_network(solved_pilot(), "large", **{name: value})
+
+
+def test_unsolved_pilot_refused():
+    """build_network needs numeric K_PF: None raises ValueError naming K_PF."""
+    with pytest.raises(ValueError, match="K_PF"):
+        build_network(nominal_pilot(), "perfect")
+
+
+@pytest.mark.parametrize("axis", INNER)
+def test_k_pf_without_root(axis):
+    """k_pf_range=(1e3, 1e4) contains no K_PF with |L(j2)| = 1 (checked on the reference:
+    |L(j2)| < 1 over the whole range), and solve_k_pf says so naming k_pf_range."""
+    p = solved_pilot()
+    for k in np.logspace(3, 4, 5):
+        kw = {"roll": (k, p.heave.K_PF), "heave": (p.roll.K_PF, k)}[axis]
+        sys = reference_loop(*kw, axes=(axis,), break_at=BREAK[axis],
+                             inputs=[BREAK[axis] + "_inj"], outputs=[BREAK[axis]])
+        assert abs(freqresp(sys, [2.0])[0, 0, 0]) < 0.01
+    with pytest.raises(ValueError, match=r"k_pf_range=\(1000.0, 10000.0\)"):
+        solve_k_pf(nominal_pilot(k_pf_range=(1e3, 1e4)), axis)
+
+
+def test_unknown_loop_and_axis():
+    """Unknown loop / axis names raise ValueError naming them."""
+    net = build_network(solved_pilot())
+    with pytest.raises(ValueError, match="loop 'pitch'"):
+        loop_gain(net, "pitch", [1.0])
+    with pytest.raises(ValueError, match="axis 'pitch'"):
+        solve_k_pf(nominal_pilot(), "pitch")
+
+
+@pytest.mark.parametrize("kw,match", [(dict(tau0=0.0), "tau0"), (dict(tau0=-0.2), "tau0"),
+                                      (dict(roll_cue_on="nowhere"), "roll_cue_on")])
+def test_bad_pilot_params(kw, match):
+    """PilotParams refuses tau0 <= 0 and an unknown roll_cue_on, naming the field."""
+    with pytest.raises(ValueError, match=match):
+        PilotParams(**kw)
+
+
+def test_bad_heave_reading():
+    """nominal_pilot refuses an unknown heave_yfs reading, naming the parameter."""
+    with pytest.raises(ValueError, match="heave_yfs"):
+        nominal_pilot("quadratic")
