@@ -199,9 +199,10 @@ PAPER_METRIC = {"nominal": 0.0, "1": 0.21, "2": 0.47, "3": 0.28, "4": 0.53, "5":
                 "8": 0.25, "9": None, "10": 0.29, "11": None, "12": 0.28, "13": None}
 
 
-def table3_config(name, **overrides) -> SimConfig:
+def table3_config(preset, **overrides) -> SimConfig:
     """Preset ``'nominal'`` or ``'1'``..``'13'`` of Table 3, with optional overrides."""
-    key = str(name)
+    key = str(preset)
+    name = preset
     if key not in TABLE3:
         raise ValueError(f"config: unknown Table 3 configuration {name!r}; expected 'nominal' or 1..13")
     motion, dp, dr, ts, dm, dv = TABLE3[key]

@@ -33,7 +33,7 @@ from .vehicle import bo105
 
 __all__ = [
     "INNER", "OUTER", "CUE_CHANNELS", "build_network", "solve_k_pf", "solved_pilot",
-    "loop_gain", "loop_margins", "closed_loop_stable", "loop_report", "check_delay",
+    "loop_gain", "loop_margins", "closed_loop_stable", "unstable_modes", "loop_report", "check_delay",
 ]
 
 INNER = ("roll", "heave")
@@ -251,26 +251,22 @@ _LOOP_SIGNALS = {
 
 
 def unstable_modes(A: np.ndarray, C: np.ndarray | None = None, *, tol: float = 1e-9) -> np.ndarray:
-    """Eigenvalues of ``A`` with Re >= 0 that ``C`` observes (PBH test).
+    """Eigenvalues of ``A`` with Re >= -tol that ``C`` observes.
 
-    A mode ``C`` cannot see (for example the kinematic integrators y, h and the w state
-    when their loops are open) is hidden from the loop and does not make it unstable.
+    A mode is observed when its eigenvector v has |C v| / |v| above 1e-8 times the largest
+    such ratio over all modes (scale free: the hidden kinematic integrators give ~1e-14).
+    Modes ``C`` cannot see (for example the kinematic integrators y, h and the w state
+    when their loops are open) are hidden from the loop and do not make it unstable.
     """
     if not A.size:
         return np.zeros(0, complex)
-    ev = np.linalg.eigvals(A)
-    bad = ev[ev.real >= -tol]
+    ev, V = np.linalg.eig(A)
+    sel = ev.real >= -tol
     if C is None:
-        return bad
-    n = A.shape[0]
-    scale = max(1.0, np.linalg.norm(A, 2))
-    keep = []
-    for lam in bad:
-        M = np.vstack([lam * np.eye(n) - A, C])
-        smin = np.linalg.svd(M, compute_uv=False)[-1]
-        if smin > 1e-8 * scale:
-            keep.append(lam)
-    return np.array(keep, complex)
+        return ev[sel]
+    ratio = np.linalg.norm(C @ V, axis=0) / np.linalg.norm(V, axis=0)
+    seen = ratio > 1e-8 * max(ratio.max(), 1e-300)
+    return ev[sel & seen]
 
 
 def closed_loop_stable(net: Network, loop: str | None = None, *, pade_order: int = 6,
@@ -284,7 +280,8 @@ def closed_loop_stable(net: Network, loop: str | None = None, *, pade_order: int
     """
     C = None
     if loop in INNER:
-        net = _inner_single_axis(net, loop) if single_axis else net.cut("phi_c", "hdot_c")
+        other = _AXIS_CONTROL["heave" if loop == "roll" else "roll"]
+        net = net.cut("phi_c", "hdot_c", other) if single_axis else net.cut("phi_c", "hdot_c")
     core = net.core(delays="pade", cues="off", pade_order=pade_order)
     if loop in INNER:
         C = core.C[[core.index(s) for s in _LOOP_SIGNALS[loop] if s in core.signals]]

@@ -151,7 +151,12 @@ def parse_rational(text: str) -> control.TransferFunction:
             "are allowed"
         )
 
-    out = ev(tree)
+    try:
+        out = ev(tree)
+    except (ZeroDivisionError, ValueError) as exc:
+        if isinstance(exc, NotationError):
+            raise
+        raise NotationError(f"rational expression {text!r} is not a valid transfer function: {exc}") from None
     if isinstance(out, float):
         out = control.tf([out], [1.0])
     return control.tf(out.num[0][0], out.den[0][0])

@@ -207,9 +207,9 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
 @functools.partial(jax.jit, static_argnames=("lay", "omega", "dt", "bound", "kappa", "clip", "records"))
 def rollout(sys: DiscreteSystem, keys, inp: SharedInputs, *, lay: Layout, omega: tuple, dt: float,
             bound: float, kappa: float, clip: float, records: bool = False):
-    """Rollout of stacked configurations (leading axis of ``sys``) for a batch of seeds."""
+    """Rollout of stacked configurations (leading axis of ``sys`` and ``keys``)."""
     f = functools.partial(_rollout_one, lay, omega, dt, bound, kappa, clip, records)
-    return jax.vmap(f, in_axes=(0, None, None))(sys, keys, inp)
+    return jax.vmap(f, in_axes=(0, 0, None))(sys, keys, inp)
 
 
 # -- high level -----------------------------------------------------------------------
@@ -250,20 +250,54 @@ class RolloutResult(NamedTuple):
     timing: dict
 
 
+def _chunk_key(configs, seeds_chunk, omega, dtype, records) -> str:
+    import hashlib
+    import json
+
+    from . import __version__
+    from .configs import config_to_dict
+
+    blob = json.dumps({"v": __version__, "cfg": [config_to_dict(c) for c in configs], "seeds": seeds_chunk.tolist(),
+                       "omega": [float(w) for w in omega], "dtype": dtype, "records": records}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _save_atomic(path, **arrays):
+    import os
+    import tempfile
+
+    d = os.path.dirname(str(path)) or "."
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp.npz")
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
 def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
-             chunk: int | None = None, omega=METRIC_OMEGA, progress=None) -> RolloutResult:
+             chunk: int | None = None, omega=METRIC_OMEGA, progress=None, cache_dir=None) -> RolloutResult:
     """Simulate configurations (same model switches, dt, duration) for ``seeds``.
 
-    Seeds run in chunks of ``chunk`` (default: all); results are identical for any chunking
-    because noise depends only on (seed, channel, hold).  ``progress(done, total)`` is
-    called after each chunk.
+    ``seeds`` is one array used by every configuration (common random numbers) or a list
+    of equally long arrays, one per configuration (an independent nominal ensemble is a
+    configuration with its own seeds).  Seeds run in chunks of ``chunk`` (default: all);
+    results are identical for any chunking because noise depends only on (seed, channel,
+    hold).  ``progress(done, total)`` is called after each chunk.  With ``cache_dir``
+    each finished chunk is written there atomically (write, then rename) and a rerun loads
+    it instead of recomputing: an interrupted run loses at most the chunk in flight.
     """
     configs = list(configs)
     c0 = configs[0]
     for c in configs[1:]:
         if c.model_key() != c0.model_key() or c.cues != c0.cues or c.ts != c0.ts or c.clip != c0.clip or c.bound != c0.bound:
             raise ValueError(f"simulate: configuration {c.name!r} differs from {c0.name!r} in model switches, dt, duration, ts, cues, clip or bound; run them separately")
-    seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+    if isinstance(seeds, (list, tuple)) and len(seeds) and np.ndim(seeds[0]) == 1:
+        seed_sets = [np.asarray(x, dtype=np.int64) for x in seeds]
+        if len(seed_sets) != len(configs) or len({x.size for x in seed_sets}) != 1:
+            raise ValueError("simulate: give one seed array per configuration, all of the same length")
+    else:
+        s1 = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        seed_sets = [s1] * len(configs)
+    seeds = np.stack(seed_sets)  # (n_cfg, B)
     dt_ = jnp.float32 if dtype == "float32" else jnp.float64
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
@@ -274,22 +308,44 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     cmds = commands_for(c0)
     inp = shared_inputs(cmds, c0.dt, lay.period, dt_)
     t_build = _time.perf_counter() - t0
-    chunk = chunk or seeds.size
+    n_seeds = seeds.shape[1]
+    chunk = chunk or n_seeds
     parts = []
     t_run = 0.0
     kw = dict(lay=lay, omega=tuple(float(w) for w in omega), dt=c0.dt, bound=c0.bound,
               kappa=clip_variance(c0.clip), clip=c0.clip, records=records)
-    for i0 in range(0, seeds.size, chunk):
-        s = seeds[i0:i0 + chunk]
-        keys = seed_keys(s, lay.hold_channels)
+    if cache_dir is not None:
+        import os
+
+        os.makedirs(cache_dir, exist_ok=True)
+    n_cached = 0
+    for i0 in range(0, n_seeds, chunk):
+        path = None
+        if cache_dir is not None:
+            import os
+
+            path = os.path.join(str(cache_dir), f"chunk_{i0:07d}_{_chunk_key(configs, seeds[:, i0:i0 + chunk], omega, dtype, records)}.npz")
+            if os.path.exists(path):
+                z = np.load(path)
+                red = Reductions(*(z[f] for f in Reductions._fields))
+                outs = z["outs"] if records else None
+                parts.append((red, outs))
+                n_cached += 1
+                if progress:
+                    progress(min(i0 + chunk, n_seeds), n_seeds)
+                continue
+        keys = jnp.stack([seed_keys(s[i0:i0 + chunk], lay.hold_channels) for s in seeds])
         t1 = _time.perf_counter()
         red, outs = rollout(sys, keys, inp, **kw)
         red = jax.tree_util.tree_map(np.asarray, red)
         outs = None if outs is None else np.asarray(outs)
         t_run += _time.perf_counter() - t1
+        if path is not None:
+            extra = {"outs": outs} if records else {}
+            _save_atomic(path, **red._asdict(), **extra)
         parts.append((red, outs))
         if progress:
-            progress(min(i0 + chunk, seeds.size), seeds.size)
+            progress(min(i0 + chunk, n_seeds), n_seeds)
     cat = lambda f: np.concatenate([getattr(p[0], f) for p in parts], axis=1)
     dre, dim = cat("dft_re"), cat("dft_im")
     dft = dre + 1j * dim
@@ -303,5 +359,5 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     return RolloutResult(
         configs, seeds, np.asarray(omega), dft[:, :, :2], dft[:, :, 2:], np.sqrt(cat("sse") / steps),
         cat("maxerr"), cat("peak"), cat("env"), cat("alive"), cat("diverge_step"), rec, models, cmds,
-        {"build_s": t_build, "run_s": t_run},
+        {"build_s": t_build, "run_s": t_run, "chunks_cached": n_cached},
     )

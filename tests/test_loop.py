@@ -126,20 +126,9 @@ def test_reference_discriminates():
 
 
 # --- stability against the reference's eigenvalues ------------------------------------
-_BUG_INNER = pytest.mark.xfail(
-    strict=True,
-    reason="bug: closed_loop_stable(net, inner) (a) cuts the loop's own error (via "
-    "_inner_single_axis), so it tests the OPEN loop, and (b) its PBH filter drops every "
-    "unstable mode (threshold 1e-8*||A||_2 ~ 1e2 on a core with ||A|| ~ 1e10); the "
-    "closed single-axis heave loop is unstable here (reference poles +0.0024/+0.091 +- 3j)",
-)
-
-
 @pytest.mark.parametrize(
     "reading,motion,axis",
-    [(r, m, a) if not (r == "literal" and a == "heave" and m in ("small", "static"))
-     else pytest.param(r, m, a, marks=_BUG_INNER)
-     for r in READINGS for m in ("perfect", "large", "small", "static") for a in INNER],
+    [(r, m, a) for r in READINGS for m in ("perfect", "large", "small", "static") for a in INNER],
 )
 def test_inner_stability_matches_reference(pilots, reading, motion, axis):
     """closed_loop_stable(net, axis) equals the sign of the largest real part of the

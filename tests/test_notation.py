@@ -141,8 +141,6 @@ def test_notation_error_is_value_error():
     assert issubclass(NotationError, ValueError)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: parse_rational('1/0') raises ZeroDivisionError, "
-                   "'s/0' a bare control ValueError; neither is a NotationError naming the string")
 @pytest.mark.parametrize("text", ["1/0", "s/0"])
 def test_rational_division_by_zero_is_notation_error(text):
     """A zero denominator in a rational expression is a NotationError naming the string."""
