@@ -1,7 +1,7 @@
 """Calibration of the visual cue model against remnant spectra (SPEC 10; paper Figs. 5-6).
 
 Fits log(dvar) -- and with ``fit_filter`` log(w_f), the break frequency of the cue noise
-filter -- with optax (Adam) through the differentiable scan of :mod:`jaxfid.remnant`, so
+filter -- with optax (L-BFGS by default, Adam as an option) through the differentiable scan of :mod:`jaxfid.remnant`, so
 that the model's normalised effective-remnant PSD (dB) matches a reference curve:
 
     loss(theta) = mean_i (model_db(omega_i) - ref_db(omega_i))^2,  omega_i in band
@@ -10,7 +10,8 @@ over the reference's own frequencies in the band (default 0.3-10 rad/s), the mod
 interpolated linearly in log omega.  Common random numbers: the same noise keys every
 iteration; calibration seeds start at 1_000_000 [R], disjoint from the reference seeds
 0, 1, ... that ``jaxfid remnant`` uses by default (checked when a reference states its
-seeds).  The loss and its gradient are one jitted function, compiled once per shape.
+seeds).  The loss and its gradient (and, for L-BFGS, the line search around them) are
+one jitted function, compiled once per shape.
 
 Reference spectra are CSV files ``omega_rad_s,psd_db`` with '#' header lines stating
 provenance, sidedness, units and normalisation (:func:`read_reference`).  Shipped:
@@ -40,7 +41,7 @@ from .remnant import (SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask, _psd_d
 __all__ = [
     "Reference", "SHIPPED", "DATA_DIR", "read_reference", "write_reference", "resolve_reference",
     "parametric_reference", "calibrate", "make_loss", "loss_and_grad_fn", "loss_args", "check_band",
-    "register_cli", "plot_calibration",
+    "register_cli", "plot_calibration", "lbfgs_step_fn", "OPTIMIZERS",
     "DEFAULT_BAND", "FIRST_ORDER_K2", "FIRST_ORDER_T", "LEVISON_RHO",
 ]
 
@@ -276,11 +277,41 @@ def model_psd_on(model: RemnantModel, seeds, omega_ref, *, dvar, w_f):
     return np.interp(np.log(omega_ref), np.log(omega[1:]), db[1:])
 
 
+@functools.lru_cache(maxsize=None)
+def lbfgs_step_fn(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter: bool):
+    """(optax.lbfgs(), jitted step) for one static configuration (compiled once per shape).
+
+    ``step(theta, state, mats, c, keys, ref_logw, ref_db) -> (theta, state, loss)``: one
+    L-BFGS iteration with optax's zoom line search (strong Wolfe) on the loss, which is
+    NaN when any seed's loop diverged (the line search then backs off).
+    """
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    loss = make_loss(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter)
+    opt = optax.lbfgs()
+
+    def step(theta, state, *args):
+        def f(p):
+            val, ok = loss(p, *args)
+            return jnp.where(jnp.all(ok), val, jnp.nan)
+
+        value, grad = optax.value_and_grad_from_state(f)(theta, state=state)
+        updates, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=f)
+        return optax.apply_updates(theta, updates), state, value
+
+    return opt, jax.jit(step)
+
+
+OPTIMIZERS = ("lbfgs", "adam")
+
+
 def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, seeds: int = 16,
-              seed_start: int = SEED_OFFSET_CALIBRATION, iterations: int = 30, dvar0: float = 1.0,
-              w_f0: float | None = None, fit_filter: bool = False, learning_rate: float = 0.3,
-              b1: float = 0.0, progress=None) -> dict:
-    """Fit log(dvar) (and log(w_f) with ``fit_filter``) to ``reference`` with optax Adam.
+              seed_start: int = SEED_OFFSET_CALIBRATION, iterations: int = 20, dvar0: float = 1.0,
+              w_f0: float | None = None, fit_filter: bool = False, optimizer: str = "lbfgs",
+              learning_rate: float = 0.05, xtol: float = 1e-7, progress=None) -> dict:
+    """Fit log(dvar) (and log(w_f) with ``fit_filter``) to ``reference`` with optax.
 
     Parameters
     ----------
@@ -291,32 +322,36 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
         rad/s, within the reference's range and the model's Welch grid.
     seeds, seed_start : int
         Calibration seeds ``seed_start .. seed_start + seeds - 1`` [R: 1_000_000 + i];
-        refused if they overlap the seeds the reference says made it.
+        refused if they overlap the seeds the reference says made it.  The same keys are
+        used at every iteration (common random numbers).
     iterations : int
-        Adam updates; the loss is evaluated once more at the final parameters.
+        Most optimizer iterations; L-BFGS stops earlier once max |d theta| < ``xtol``.
     dvar0, w_f0 : float
         Start values (w_f0 defaults to the model's w_f).
+    optimizer : {'lbfgs', 'adam'}
+        [R] ``optax.lbfgs`` (default: the loss is nearly quadratic in log dvar and L-BFGS
+        converges in 2-6 iterations) or ``optax.adam(learning_rate)`` (rings around the
+        optimum for tens of iterations; kept as an option).
     learning_rate : float
-        [R] Adam step size on the log parameters (0.3, constant).
-    b1 : float
-        [R] Adam's first-moment decay, 0 (no momentum).  The loss is close to quadratic
-        in log dvar (the PSD scales with dvar); with optax's default 0.9 Adam rings
-        around the optimum for ~30 iterations, with 0 it settles in ~10 from a start a
-        factor 3 away.
+        Adam's step size on the log parameters.
+    xtol : float
+        [R] L-BFGS stopping tolerance on the log parameters.
     progress : callable or None
-        Called with (iteration, loss, dvar, w_f) after each evaluation.
+        Called with (iteration, loss, dvar, w_f) for every evaluated point.
 
     Returns
     -------
     dict
-        dvar, w_f (the final value; fitted only with ``fit_filter``), loss, loss_initial,
-        iterations, band, seeds, history, ...
+        dvar, w_f (when fitted), loss (at the returned parameters), loss_initial,
+        iterations (performed), band, seeds, history, ...
     """
     import jax.numpy as jnp
     import optax
 
     dvar0 = check_positive("dvar0", dvar0)
     w_f0 = check_positive("w_f0", model.task.w_f if w_f0 is None else w_f0)
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
     check_positive("learning_rate", learning_rate)
     iterations = int(iterations)
     if iterations < 0:
@@ -329,33 +364,57 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
                              f"reference {reference.source}; choose a disjoint seed_start")
     t = model.task
     (lo, hi), n_band, args = loss_args(model, reference, band, seed_arr)
-    f = loss_and_grad_fn(*model.statics, t.n_skip, int(t.nperseg), bool(fit_filter))
     theta = jnp.array([math.log(dvar0), math.log(w_f0)])
-    opt = optax.adam(learning_rate, b1=b1)
-    state = opt.init(theta)
+    statics = (*model.statics, t.n_skip, int(t.nperseg), bool(fit_filter))
     history = []
-    for it in range(iterations + 1):
-        (loss, ok), g = f(theta, *args)
-        loss = float(loss)
-        dv, wf = float(np.exp(theta[0])), float(np.exp(theta[1]))
-        if not np.all(np.asarray(ok)) or not np.isfinite(loss):
+
+    def record(it, loss, th):
+        dv, wf = float(np.exp(th[0])), float(np.exp(th[1]))
+        if not np.isfinite(loss):
             raise ValueError(f"calibration: the loop diverged or the loss is not finite at iteration {it} "
-                             f"(dvar = {dv:.4g}, w_f = {wf:.4g}); lower dvar0 or learning_rate")
-        history.append({"iteration": it, "loss": loss, "dvar": dv, "w_f": wf})
+                             f"(dvar = {dv:.4g}, w_f = {wf:.4g}); lower dvar0")
+        history.append({"iteration": it, "loss": float(loss), "dvar": dv, "w_f": wf})
         if progress is not None:
-            progress(it, loss, dv, wf)
-        if it == iterations:
-            break
-        updates, state = opt.update(g, state, theta)
-        theta = optax.apply_updates(theta, updates)
+            progress(it, float(loss), dv, wf)
+
+    done = 0
+    if optimizer == "lbfgs":
+        import jax
+
+        opt, step = lbfgs_step_fn(*statics)
+        # strong dtypes, as the jitted step returns them: one compile, not two
+        state = jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype), opt.init(theta))
+        for it in range(iterations):
+            new, state, value = step(theta, state, *args)
+            if it == 0:
+                record(0, float(value), np.asarray(theta))
+            done = it + 1
+            theta_old, theta = np.asarray(theta), new
+            record(done, float(optax.tree_utils.tree_get(state, "value")), np.asarray(theta))
+            if np.max(np.abs(np.asarray(theta) - theta_old)) < xtol:
+                break
+        if iterations == 0:
+            (loss, ok), _ = loss_and_grad_fn(*statics)(theta, *args)
+            record(0, float(loss) if np.all(np.asarray(ok)) else np.nan, np.asarray(theta))
+    else:
+        f = loss_and_grad_fn(*statics)
+        opt = optax.adam(learning_rate)
+        state = opt.init(theta)
+        for it in range(iterations + 1):
+            (loss, ok), g = f(theta, *args)
+            record(it, float(loss) if np.all(np.asarray(ok)) else np.nan, np.asarray(theta))
+            if it == iterations:
+                break
+            updates, state = opt.update(g, state, theta)
+            theta = optax.apply_updates(theta, updates)
+            done = it + 1
     out = {
         "plant": t.plant, "dvar": history[-1]["dvar"], "loss": history[-1]["loss"],
         "loss_units": "dB^2 (mean squared dB difference over the band)",
-        "loss_initial": history[0]["loss"], "dvar0": dvar0, "iterations": iterations,
+        "loss_initial": history[0]["loss"], "dvar0": dvar0, "iterations": done, "max_iterations": iterations,
         "band": [lo, hi], "reference": reference.source, "reference_points_in_band": n_band,
         "seeds": {"start": int(seed_arr[0]), "count": int(seed_arr.size)},
-        "fit_filter": bool(fit_filter), "learning_rate": learning_rate,
-        "optimizer": f"optax.adam(learning_rate={learning_rate}, b1={b1})",
+        "fit_filter": bool(fit_filter), "optimizer": optimizer if optimizer == "lbfgs" else f"adam(lr={learning_rate})",
         "K_e": model.design["K_e"], "K_1": model.design["K_1"], "Y_PF": model.design["Y_PF"],
         "ts": t.ts, "tau0": t.tau0, "dt": t.dt, "nperseg": int(t.nperseg), "segments": int(t.segments),
         "history": history,
@@ -443,8 +502,8 @@ def _command_line(args) -> str:
         parts.append(f"--w-f {args.w_f:g}")
     if args.seed_start != SEED_OFFSET_CALIBRATION:
         parts.append(f"--seed-start {args.seed_start}")
-    if args.lr != 0.3:
-        parts.append(f"--lr {args.lr:g}")
+    if args.optimizer != "lbfgs":
+        parts.append(f"--optimizer {args.optimizer} --lr {args.lr:g}")
     if args.nperseg != RemnantTask.nperseg or args.segments != RemnantTask.segments:
         parts.append(f"--nperseg {args.nperseg} --segments {args.segments}")
     return " ".join(parts)
@@ -468,7 +527,7 @@ def cmd_calibrate(args) -> int:
 
     res = calibrate(model, ref, band=tuple(args.band), seeds=args.seeds, seed_start=args.seed_start,
                     iterations=args.iterations, dvar0=args.dvar0, w_f0=args.w_f, fit_filter=args.fit_filter,
-                    learning_rate=args.lr, progress=progress)
+                    optimizer=args.optimizer, learning_rate=args.lr, progress=progress)
     res["reference"] = args.reference if str(args.reference) in SHIPPED else ref.source
     res["reference_file"] = ref.source
     res["command"] = _command_line(args)
@@ -503,11 +562,13 @@ def register_cli(subparsers) -> None:
     p.add_argument("--seeds", type=int, default=16, help="number of calibration seeds (default 16)")
     p.add_argument("--seed-start", type=int, default=SEED_OFFSET_CALIBRATION,
                    help="first calibration seed (default 1000000, disjoint from reference seeds)")
-    p.add_argument("--iterations", type=int, default=30, help="Adam iterations (default 30)")
+    p.add_argument("--iterations", type=int, default=20,
+                   help="most optimizer iterations (default 20; L-BFGS stops when converged)")
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default="lbfgs", help="optax optimizer (default lbfgs)")
     p.add_argument("--dvar0", type=float, default=1.0, help="start value of dvar (default 1.0)")
     p.add_argument("--w-f", type=float, default=None, help="(start) cue filter break frequency, rad/s (default 10)")
-    p.add_argument("--lr", type=float, default=0.3,
-                   help="Adam learning rate on the log parameters (default 0.3)")
+    p.add_argument("--lr", type=float, default=0.05,
+                   help="Adam learning rate on the log parameters (only with --optimizer adam)")
     p.set_defaults(func=cmd_calibrate)
 
     p = subparsers.add_parser("remnant", help="normalised effective-remnant PSD as a reference CSV")

@@ -1,0 +1,194 @@
+"""Tests of the dvar calibration and reference spectra (jaxfid.calibrate; SPEC 10).
+
+Each test names its independent reference in its docstring.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import jaxfid  # noqa: F401  (x64)
+from jaxfid import calibrate as C
+from jaxfid import cli
+from jaxfid import remnant as R
+
+TINY = dict(nperseg=1024, segments=3, settle=2.0)  # 10.24 s analysed per seed, 1.23 rad/s bins
+TINY_CLI = ["--nperseg", "1024", "--segments", "3"]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """1/s loop, short record, and a flat -20 dB reference on a log grid."""
+    m = R.build(plant="1/(0)", **TINY)
+    return m, C.resolve_reference("levison1969_flat")
+
+
+# -- reference files ------------------------------------------------------------------------
+def test_shipped_references_match_their_formulas():
+    """The shipped CSVs equal the stated formulas: flat 10 log10(0.01) = -20 dB and
+    10 log10(K^2/(1+T^2 w^2)) with K^2 = 0.02, T = 0.2 s (independent reference: the
+    formulas written out here), with provenance and convention in the header."""
+    lev = C.resolve_reference("levison1969_flat")
+    assert np.allclose(lev.psd_db, -20.0)
+    fo = C.resolve_reference("first_order")
+    assert np.allclose(fo.psd_db, 10 * np.log10(0.02 / (1 + (0.2 * fo.omega) ** 2)), atol=1e-6)
+    for ref in (lev, fo):
+        head = "\n".join(ref.header)
+        for word in ("STAND-IN", "Jex", "AMRL-TR-71-63", "one-sided", "per rad/s", "mean-square displayed error"):
+            assert word in head
+        assert ref.omega[0] <= 0.3 and ref.omega[-1] >= 10
+    assert "Levison" in "\n".join(lev.header)
+    assert "K^2/(1 + T^2 omega^2)" in "\n".join(fo.header)
+
+
+def test_reader_converts_sidedness_and_units(tmp_path):
+    """A two-sided per-Hz curve is converted to one-sided per rad/s: +10 log10(2) and
+    -10 log10(2 pi) dB (independent reference: the definitions of the two conventions)."""
+    p = tmp_path / "user.csv"
+    p.write_text("# my digitised curve\n# sidedness: two-sided\n# units: per Hz\npsd_db,omega_rad_s\n-10,1\n-12,2\n-14,4\n")
+    ref = C.read_reference(p)
+    assert np.allclose(ref.omega, [1, 2, 4])
+    assert np.allclose(ref.psd_db, np.array([-10, -12, -14]) + 10 * np.log10(2) - 10 * np.log10(2 * np.pi))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("# x\nomega_rad_s,power\n1,2\n2,3\n", "missing column"),
+    ("# x\nomega_rad_s,psd_db\n1,-20\n1,-20\n2,-20\n", "strictly increasing"),
+    ("# x\nomega_rad_s,psd_db\n2,-20\n1,-20\n", "strictly increasing"),
+    ("# x\nomega_rad_s,psd_db\n1,-20\n2,abc\n", "not two numbers"),
+    ("# x\n", "no column header"),
+])
+def test_reader_bad_files_name_the_file(tmp_path, text, match):
+    """Bad reference CSVs raise ValueError naming the file (independent: the issue's
+    "Bad input" list)."""
+    p = tmp_path / "bad_ref.csv"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=match) as exc:
+        C.read_reference(p)
+    assert "bad_ref.csv" in str(exc.value)
+
+
+def test_band_outside_reference_range_names_file(tiny, tmp_path):
+    """A band outside the reference's frequency range is refused, naming the file."""
+    m, _ = tiny
+    p = tmp_path / "narrow.csv"
+    p.write_text("omega_rad_s,psd_db\n2,-20\n5,-20\n8,-20\n")
+    ref = C.read_reference(p)
+    with pytest.raises(ValueError, match="narrow.csv"):
+        C.calibrate(m, ref, band=(1.5, 8), iterations=0, seeds=1)
+    with pytest.raises(ValueError, match="band"):
+        C.calibrate(m, ref, band=(5, 3), iterations=0, seeds=1)
+
+
+def test_unknown_reference_and_overlapping_seeds(tiny, tmp_path):
+    """An unknown reference name is refused; calibration seeds that overlap the seeds
+    stated by a model-made reference are refused (SPEC 10: disjoint seeds)."""
+    m, _ = tiny
+    with pytest.raises(ValueError, match="neither a shipped reference"):
+        C.resolve_reference("no_such_reference")
+    om = np.array([1.0, 2.0, 4.0, 8.0])
+    p = C.write_reference(tmp_path / "r.csv", om, -20 + 0 * om, "test", seeds=(0, 10))
+    ref = C.read_reference(p)
+    assert ref.seeds == (0, 10)
+    with pytest.raises(ValueError, match="overlap"):
+        C.calibrate(m, ref, band=(1.5, 8), seeds=3, seed_start=8, iterations=0)
+
+
+# -- gradient -----------------------------------------------------------------------------
+def test_loss_gradient_checks_and_is_nonzero(tiny):
+    """The calibration loss's reverse-mode gradient w.r.t. log dvar and log w_f passes
+    ``jax.test_util.check_grads`` (independent reference: finite differences of the
+    loss) and is not zero; with fit_filter off the w_f gradient is exactly zero."""
+    m, ref = tiny
+    t = m.task
+    _, _, args = C.loss_args(m, ref, (1.5, 40), np.arange(10**6, 10**6 + 2))
+    loss = C.make_loss(*m.statics, t.n_skip, int(t.nperseg), True)
+    f = jax.jit(lambda th: loss(th, *args)[0])
+    theta = jnp.array([math.log(0.7), math.log(10.0)])
+    check_grads(f, (theta,), order=1, modes=("rev",), eps=1e-5, atol=1e-6, rtol=1e-6)
+    g = jax.grad(f)(theta)
+    assert abs(float(g[0])) > 1.0  # dB^2 per unit log dvar
+    # a central difference in log dvar by hand
+    h = 1e-5
+    fd = (float(f(theta + jnp.array([h, 0.0]))) - float(f(theta - jnp.array([h, 0.0])))) / (2 * h)
+    assert float(g[0]) == pytest.approx(fd, rel=1e-5)
+    (_, _), g_fixed = C.loss_and_grad_fn(*m.statics, t.n_skip, int(t.nperseg), False)(theta, *args)
+    assert float(g_fixed[1]) == 0.0 and float(g_fixed[0]) == pytest.approx(float(g[0]), rel=1e-12)
+
+
+def test_second_calibration_does_not_recompile(tiny):
+    """A second calibration with the same shapes reuses the compiled step (optax-style
+    no-recompile check: the jitted function's cache holds one entry)."""
+    m, ref = tiny
+    t = m.task
+    kw = dict(band=(1.5, 40), seeds=2, iterations=3)
+    r1 = C.calibrate(m, ref, dvar0=1.0, **kw)
+    r2 = C.calibrate(m, ref, dvar0=0.5, **kw)
+    _, step = C.lbfgs_step_fn(*m.statics, t.n_skip, int(t.nperseg), False)
+    assert step._cache_size() == 1
+    assert r1["loss"] < r1["loss_initial"] and r2["loss"] < r2["loss_initial"]
+    # Adam, the optional optimizer, also lowers the loss
+    r3 = C.calibrate(m, ref, dvar0=1.0, optimizer="adam", learning_rate=0.1, **kw)
+    assert r3["loss"] < r3["loss_initial"] and r3["optimizer"].startswith("adam")
+
+
+# -- recovery --------------------------------------------------------------------------------
+@pytest.mark.parametrize("plant, factor", [("1/(0)", 3.0), ("1/(0)^2", 1 / 3.0)])
+def test_recovery_through_the_cli(plant, factor, tmp_path):
+    """A reference made by ``jaxfid remnant`` at dvar = 0.5 (seeds 0..63) is recovered by
+    ``jaxfid calibrate`` (seeds 1_000_000..1_000_031, disjoint) within 5% from a start a
+    factor 3 away.  Independent reference: the dvar the reference was made with.
+
+    The band is widened to 0.3-60 rad/s: the fitted level's seed-to-seed scatter is set
+    by record length x bandwidth; at these seed counts it is about 1.3% rms
+    (docs/remnant.md), so 5% is about 4 sigma.
+    """
+    true = 0.5
+    rdir, cdir = tmp_path / "ref", tmp_path / "cal"
+    assert cli.main(["remnant", "--plant", plant, "--dvar", str(true), "--seeds", "64", "--out", str(rdir)]) == 0
+    csv = rdir / "remnant_psd.csv"
+    ref = C.read_reference(csv)
+    assert ref.seeds == (0, 64)
+    rc = cli.main(["calibrate", "--plant", plant, "--reference", str(csv), "--out", str(cdir), "--band", "0.3", "60",
+                   "--seeds", "32", "--iterations", "12", "--dvar0", str(true * factor)])
+    assert rc == 0
+    res = json.loads((cdir / "calibration.json").read_text())
+    assert res["dvar"] == pytest.approx(true, rel=0.05)
+    assert res["dvar0"] == pytest.approx(true * factor)
+    assert res["seeds"] == {"start": 1_000_000, "count": 32}
+    assert res["band"] == [0.3, 60.0] and res["iterations"] >= 2
+    assert res["loss"] < 0.2 * res["loss_initial"]
+    assert "reference" in res and "w_f" not in res
+    assert (cdir / "calibration.png").stat().st_size > 10_000
+
+
+def test_cli_fit_filter_and_bad_input(tmp_path, capsys):
+    """``--fit-filter`` writes w_f; bad input exits 2 with a message naming the
+    parameter or file (independent: the issue's "Bad input" list)."""
+    out = tmp_path / "ff"
+    rc = cli.main(["calibrate", "--plant", "1/(0)", "--reference", "first_order", "--out", str(out), "--fit-filter",
+                   "--band", "1.5", "40", "--seeds", "2", "--iterations", "2", *TINY_CLI])
+    assert rc == 0
+    res = json.loads((out / "calibration.json").read_text())
+    assert "w_f" in res and res["fit_filter"] and res["w_f"] != 10.0
+    capsys.readouterr()
+    cases = [
+        (["remnant", "--plant", "1/(0)", "--dvar", "0", "--seeds", "1", "--out", str(tmp_path)], "dvar"),
+        (["remnant", "--plant", "1/(0)", "--dvar", "-2", "--seeds", "1", "--out", str(tmp_path)], "dvar"),
+        (["remnant", "--plant", "1/(0", "--dvar", "1", "--seeds", "1", "--out", str(tmp_path)], "plant"),
+        (["calibrate", "--plant", "1/(0)", "--reference", "first_order", "--out", str(tmp_path), "--dvar0", "0"],
+         "dvar0"),
+        (["calibrate", "--plant", "1/(0)", "--reference", "first_order", "--out", str(tmp_path), "--band", "0.05",
+          "10"], "remnant_first_order.csv"),
+        (["calibrate", "--plant", "x/(0)", "--reference", "first_order", "--out", str(tmp_path)], "plant"),
+    ]
+    for argv, word in cases:
+        assert cli.main(argv) == 2
+        assert word in capsys.readouterr().err
