@@ -249,9 +249,12 @@ def stack_systems(models: list[DiscreteModel]):
         if (l.wf_names, l.rf_names, l.hold_channels, l.hold_levels, l.period) != \
            (lay0.wf_names, lay0.rf_names, lay0.hold_channels, lay0.hold_levels, lay0.period):
             raise ValueError(f"stack_systems: configuration {md.cfg.name!r} has a different layout from {models[0].cfg.name!r}")
-    n = max(md.layout.n for md in models)
-    L_wf = max(md.layout.L_wf for md in models)
-    L_rf = max(md.layout.L_rf for md in models)
+    # canonical sizes, so that configurations of one layout share one executable:
+    # states padded to a multiple of 8, ring buffers to a multiple of 32 steps
+    up = lambda v, k: int(-(-v // k) * k)
+    n = up(max(md.layout.n for md in models), 8)
+    L_wf = up(max(md.layout.L_wf for md in models), 32)
+    L_rf = up(max(md.layout.L_rf for md in models), 32)
     systems = [md.system(n) for md in models]
     stacked = DiscreteSystem(
         np.stack([s.M for s in systems]),

@@ -100,7 +100,7 @@ def shared_inputs(commands: Commands, dt: float, period: int, dtype=jnp.float64)
     ext = prep(commands.as_inputs())
     t = (commands.time[0] + dt * np.arange(P * period)).reshape(P, period)
     yd = prep(np.stack([commands.y_des, commands.h_des], axis=1))
-    mask = prep(np.concatenate([np.ones(steps), np.zeros(pad)]))
+    mask = np.concatenate([np.ones(steps), np.zeros(pad)]).reshape(P, period)
     return SharedInputs(jnp.asarray(ext, dtype), jnp.asarray(t, dtype), jnp.asarray(yd, dtype),
                         jnp.asarray(mask, dtype), jnp.arange(P, dtype=jnp.int32))
 
@@ -154,11 +154,18 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         ext, t, ydes, mask, j = xs
         r_new = draw(j)
         c, o0 = step(c, ext[0], lay.n_hold > 0, r_new)
+        h0 = c.held
         if lay.period > 1:
-            c, orest = jax.lax.scan(lambda cc, e: step(cc, e, False, None), c, ext[1:])
+            def inner(cc, e):
+                cc, o = step(cc, e, False, None)
+                return cc, (o, cc.held)
+
+            c, (orest, hrest) = jax.lax.scan(inner, c, ext[1:])
             outs = jnp.concatenate([o0[None], orest], axis=0)  # (N, B, n_out)
+            helds = jnp.concatenate([h0[None], hrest], axis=0)  # (N, B, n_hold)
         else:
             outs = o0[None]
+            helds = h0[None]
         red = c.red
         alive_f = red.alive.astype(dtype)
         w = (mask * dt).astype(dtype)
@@ -191,7 +198,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
             red=Reductions(jnp.where(keep[:, :, None], dre, 0.0), jnp.where(keep[:, :, None], dim, 0.0),
                            jnp.where(keep, sse, 0.0), jnp.where(keep, maxerr, 0.0), peak, env, alive, dstep),
         )
-        return c, (outs if records else None)
+        return c, ((outs, helds) if records else None)
 
     z = lambda *s: jnp.zeros(s, dtype)
     red0 = Reductions(z(B, 4, nf), z(B, 4, nf), z(B, 2), z(B, 2), z(B), z(B, N_SEGMENTS),
@@ -200,7 +207,9 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
                 z(B, lay.n_hold), z(B, lay.n_hold), jnp.zeros((), jnp.int32), red0)
     cT, outs = jax.lax.scan(period_body, c0, (inp.ext, inp.t, inp.ydes, inp.mask, inp.period))
     if records:
-        outs = outs.reshape((-1,) + outs.shape[2:])  # (steps_padded, B, n_out)
+        o, h = outs
+        outs = jnp.concatenate([o, h], axis=-1)
+        outs = outs.reshape((-1,) + outs.shape[2:])  # (steps_padded, B, n_out + n_hold)
     return cT.red, outs
 
 
@@ -356,6 +365,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         rec = {"time": cmds.time}
         for i, s in enumerate(OUT_SIGNALS):
             rec[s] = np.moveaxis(o[..., i], 1, 2)  # (cfg, B, steps)
+        rec["held"] = np.moveaxis(o[..., len(OUT_SIGNALS):], 1, 2)  # (cfg, B, steps, n_hold)
     return RolloutResult(
         configs, seeds, np.asarray(omega), dft[:, :, :2], dft[:, :, 2:], np.sqrt(cat("sse") / steps),
         cat("maxerr"), cat("peak"), cat("env"), cat("alive"), cat("diverge_step"), rec, models, cmds,

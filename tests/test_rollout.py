@@ -1,0 +1,199 @@
+"""The discrete closed loop and its scan (SPEC 4-6, 11; issue 3) against independent references."""
+
+from dataclasses import replace
+
+import control
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal
+
+from jaxfid.configs import table3_config
+from jaxfid.discrete import OUT_SIGNALS, build_discrete
+from jaxfid.rollout import _gather_delay, commands_for, simulate
+from jaxfid.stability import discrete_statespace, linear_verdict, simulated_verdict
+from jaxfid import visual_cue as vc
+
+SHORT = dict(duration=12.0)
+
+
+def _forced(md, cmds):
+    """control.forced_response of the cues-off discrete loop (delay registers as states)."""
+    sys = discrete_statespace(md)
+    return control.forced_response(sys, T=np.arange(cmds.time.size) * md.cfg.dt, U=cmds.as_inputs().T).outputs
+
+
+@pytest.mark.parametrize("name", ["nominal", "1"])
+def test_scan_equals_control_forced_response(name):
+    """Cues and noise off, 60 s: the lax.scan rollout equals control.forced_response of the
+    same discrete-time system (built as a control.StateSpace with dt, delay states
+    included) to 1e-9 relative, for every read-out signal."""
+    cfg = table3_config(name, cues=False)
+    r = simulate([cfg], [0], records=True)
+    ref = _forced(r.models[0], r.commands)
+    for i, s in enumerate(OUT_SIGNALS):
+        got = r.records[s][0, 0]
+        scale = max(1.0, np.abs(ref[i]).max())
+        assert np.max(np.abs(got - ref[i])) / scale < 1e-9, s
+
+
+def test_convergence_first_order_in_dt():
+    """Cues off: halving dt moves the rollout toward the continuous loop (high-order Pade
+    delays, control.forced_response of the continuous python-control system fed the same
+    commands) at first order: error ratios ~2."""
+    from jaxfid.discrete import config_pilot
+    from jaxfid.loop import build_network
+
+    errs = []
+    for dt in (0.01, 0.005, 0.0025):
+        cfg = table3_config("nominal", cues=False, dt=dt, duration=15.0, lead_in=0.6)
+        r = simulate([cfg], [0], records=True)
+        c = r.commands
+        net = build_network(config_pilot(cfg), "perfect")
+        S = net.statespace(["y_c", "ydot_c", "h_c"], ["phi", "delta_A", "delta_C"], pade_order=8)
+        # the discrete loop holds each command sample over its step: feed the continuous
+        # model the same staircase (sampled on a 20x finer grid) so that only the loop's
+        # discretisation differs
+        k = 20
+        tf = c.time[0] + dt / k * np.arange(c.time.size * k)
+        u = np.repeat(c.as_inputs(), k, axis=0)
+        yc = control.forced_response(S, T=tf - tf[0], U=u.T).outputs[:, ::k]
+        got = np.stack([r.records["phi"][0, 0], r.records["delta_A"][0, 0], r.records["delta_C"][0, 0]])
+        errs.append(np.max(np.abs(got - yc) / np.abs(yc).max(axis=1, keepdims=True)))
+    ratios = np.array(errs[:-1]) / np.array(errs[1:])
+    assert np.all((ratios > 1.6) & (ratios < 2.6)), (errs, ratios)
+
+
+def test_delay_line_shifts_by_exact_samples():
+    """The ring buffer returns the value written exactly n steps earlier (n = 0..L-1),
+    compared with a numpy shift."""
+    L = 7
+    n = jnp.array([0, 1, 3, 6])
+    x = np.random.default_rng(0).normal(size=(40, 1, 4))
+
+    def body(buf, xk_k):
+        xk, k = xk_k
+        buf = jax.lax.dynamic_update_index_in_dim(buf, xk, jnp.mod(k, L), axis=1)
+        return buf, _gather_delay(buf, k, n, L)
+
+    _, out = jax.lax.scan(body, jnp.zeros((1, L, 4)), (jnp.asarray(x), jnp.arange(40)))
+    out = np.asarray(out)
+    for j, nj in enumerate(np.asarray(n)):
+        ref = np.concatenate([np.zeros(nj), x[: 40 - nj, 0, j]])
+        assert np.array_equal(out[:, 0, j], ref)
+
+
+def test_hold_changes_only_every_ts_steps():
+    """Held cue values change only on steps k with k mod (ts/dt) == 0."""
+    cfg = table3_config("1", **SHORT)
+    r = simulate([cfg], [3], records=True)
+    held = r.records["held"][0, 0]  # (steps, n_hold)
+    N = cfg.n_hold
+    changes = np.nonzero(np.any(np.diff(held, axis=0) != 0, axis=1))[0] + 1
+    assert changes.size > 10
+    assert np.all(changes % N == 0)
+
+
+def test_clipped_multiplier_variance_is_dvar():
+    """r = sqrt(dvar/kappa) clip(z) has sample variance dvar (not the truncated-normal
+    variance 0.774 dvar); kappa against numerical integration of the normal pdf."""
+    import scipy.integrate
+    import scipy.stats
+
+    kap = scipy.integrate.quad(lambda z: min(z * z, 4.0) * scipy.stats.norm.pdf(z), -12, 12, limit=200)[0]
+    assert abs(vc.KAPPA - kap) < 1e-8
+    keys = jax.vmap(lambda s: vc.noise_key(s, 2))(jnp.arange(200_000))
+    r = np.asarray(vc.hold_multipliers(keys, 7, 0.25))
+    assert abs(r.var() / 0.25 - 1) < 0.01
+    assert np.abs(r).max() <= 2 * np.sqrt(0.25 / vc.KAPPA) + 1e-12
+
+
+def test_filtered_noise_spectrum_matches_F():
+    """The cue noise on a constant displayed signal is F(s) applied to a held white
+    sequence: its one-sided PSD is |F(jw)|^2 * 2 dvar ts sinc^2(w ts/2) / (2 pi), checked
+    with scipy.signal.welch over many seeds (10% on the band 0.5-20 rad/s)."""
+    dt, ts, dvar = 0.005, 0.06, 0.5
+    p = vc.CueParams(jnp.array(dvar), jnp.array(vc.W_F), dt, int(round(ts / dt)))
+    x = jnp.ones(2**14)
+    run = jax.jit(jax.vmap(lambda k: vc.run(p, k, x)[1]))
+    n = np.asarray(run(jax.vmap(lambda s: vc.noise_key(s, 0))(jnp.arange(64))))
+    f, P = scipy.signal.welch(n, fs=1 / dt, nperseg=2048, axis=-1)
+    w = 2 * np.pi * f
+    Pw = P.mean(axis=0) / (2 * np.pi)  # per rad/s
+    F2 = vc.W_F**2 / (w**2 + vc.W_F**2)
+    theory = F2 * 2 * dvar * ts * np.sinc(w * ts / (2 * np.pi)) ** 2 / (2 * np.pi)
+    band = (w > 0.5) & (w < 20)
+    ratio = Pw[band] / theory[band]
+    assert abs(np.mean(ratio) - 1) < 0.1
+    assert np.all((ratio > 0.6) & (ratio < 1.5))
+
+
+def test_seed_identical_alone_batched_and_chunked():
+    """Seed 7 gets bit-identical noise alone, inside a batch of 1000 seeds, and in any
+    chunking (keys depend on (seed, channel, hold) only), so its results agree to rounding
+    (1e-12 relative: the GEMM's summation order may depend on the batch size)."""
+    from jaxfid.rollout import seed_keys
+
+    k_alone = seed_keys([7], range(5))
+    k_batch = seed_keys(np.arange(1000), range(5))[7:8]
+    assert np.array_equal(np.asarray(vc.hold_multipliers(k_alone, 11, 0.1)),
+                          np.asarray(vc.hold_multipliers(k_batch, 11, 0.1)))
+    cfg = table3_config("1", duration=2.0)
+    alone = simulate([cfg], [7])
+    seeds = np.arange(1000)
+    batch = simulate([cfg], seeds, chunk=384)
+    whole = simulate([cfg], seeds[:16])
+    for a, b in ((alone.C[0, 0], batch.C[0, 7]), (alone.U[0, 0], batch.U[0, 7]), (whole.C[0, 7], batch.C[0, 7]),
+                 (alone.rms_err[0, 0], batch.rms_err[0, 7])):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+
+def test_float32_close_to_float64():
+    """float32 and float64 runs of the same seeds differ per seed by < 2e-3 relative in the
+    tracking-error RMS and < 2% in the HQSF DFTs on the metric band."""
+    cfg = table3_config("1", **SHORT)
+    a = simulate([cfg], np.arange(4))
+    b = simulate([cfg], np.arange(4), dtype="float32")
+    rel = np.abs(a.rms_err - b.rms_err) / a.rms_err
+    assert rel.max() < 2e-3, rel
+    dC = np.abs(a.C - b.C).max(axis=-1) / np.abs(a.C).max(axis=-1)
+    assert dC.max() < 2e-2, dC.max()
+
+
+def test_diverging_configuration_is_flagged_and_isolated():
+    """Large motion with del_v = 0.3 s diverges: both verdicts say so, no NaN reaches any
+    summary, and configuration 1 in the same batch is unaffected."""
+    good = table3_config("1", **SHORT)
+    bad = table3_config("1", del_v=0.3, name="diverging", **SHORT)
+    both = simulate([good, bad], np.arange(6))
+    alone = simulate([good], np.arange(6))
+    assert not linear_verdict(both.models[1])["stable"]
+    sv = simulated_verdict(both.alive[1], both.env[1], bad.steps * bad.dt, bad.growth_rate, bad.growth_window)
+    assert sv["unstable_fraction"] > 0.5
+    for a in (both.C, both.U, both.rms_err, both.max_err, both.peak, both.env):
+        assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(both.C[0], alone.C[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(both.rms_err[0], alone.rms_err[0], rtol=1e-12)
+
+
+def test_table3_linear_verdicts_match_paper_pattern():
+    """One-hold-period map of the noise-free loop (delays, holds): 9, 11, 13 unstable and
+    every other Table 3 configuration stable -- the paper's pattern (Table 3)."""
+    from jaxfid.configs import TABLE3, PAPER_METRIC
+
+    for n in TABLE3:
+        v = linear_verdict(build_discrete(table3_config(n)))
+        assert v["stable"] == (PAPER_METRIC[n] is not None), (n, v)
+
+
+def test_one_compile_serves_every_configuration_of_a_shape():
+    """A second rollout with other configurations of the same layout reuses the compiled
+    executable (jit cache size does not grow)."""
+    from jaxfid.rollout import rollout
+
+    simulate([table3_config("2", duration=1.0)], [0, 1])
+    n0 = rollout._cache_size()
+    simulate([table3_config("8", duration=1.0)], [0, 1])
+    simulate([table3_config("12", duration=1.0, dvar=(0.2,) * 5)], [0, 1])
+    assert rollout._cache_size() == n0
