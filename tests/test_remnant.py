@@ -223,3 +223,13 @@ def test_bad_task_input_names_parameter(kw, match):
     "Bad input" list)."""
     with pytest.raises(ValueError, match=match):
         R.RemnantTask(**kw)
+
+
+def test_figures_run_headless(tmp_path):
+    """Figs. 4-7 are written headless (Agg) in quick mode (python-control's
+    run-the-examples practice: the figure code runs in CI on a small seed count)."""
+    from jaxfid.remnant_figures import FIGURE_NAMES, make_figures
+
+    paths = make_figures(tmp_path, seeds=2, quick=True)
+    assert [p.name for p in paths] == list(FIGURE_NAMES)
+    assert all(p.stat().st_size > 20_000 for p in paths)
