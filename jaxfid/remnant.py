@@ -47,7 +47,6 @@ Examples
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
@@ -627,8 +626,6 @@ class RemnantModel:
 
     def psd_fn(self):
         """The jitted (mats, c, dvar, w_f, keys) -> (omega, psd_db, ok) for this shape."""
-        import jax
-
         return _jit(_psd_db_fn(*self.statics, self.task.n_skip, int(self.task.nperseg)))
 
     def psd_db(self, seeds, *, dvar=None, w_f=None):
