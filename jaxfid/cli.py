@@ -98,7 +98,7 @@ def cmd_simulate(args) -> int:
     seeds = np.arange(args.seeds)
     r = simulate([cfg], seeds, records=args.records, dtype=args.dtype, progress=_progress(cfg.name))
     lin = linear_verdict(r.models[0])
-    sv = simulated_verdict(r.alive[0], r.env[0], cfg.steps * cfg.dt, cfg.growth_rate, cfg.growth_window)
+    sv = simulated_verdict(r.alive[0], r.env[0], cfg)
     ok = r.alive[0] & ~sv["diverged"]
     summ = {
         "config": config_to_dict(cfg), "seeds": seeds.tolist(), "dtype": args.dtype,

@@ -85,6 +85,9 @@ class SimConfig:
         [R] a seed diverges when its state envelope grows faster than this (1/s) over
         the last ``growth_window`` fraction of the run.
     growth_window : float
+    growth_start : float
+        [R] the growth test only looks at segments after this time (s), once the
+        maneuver (0-10 s) has settled; shorter runs get the bound test only.
     """
 
     name: str = "custom"
@@ -111,6 +114,7 @@ class SimConfig:
     bound: float = 1e4
     growth_rate: float = 0.02
     growth_window: float = 0.5
+    growth_start: float = 15.0
 
     def __post_init__(self):
         if self.motion not in MOTION_KINDS:

@@ -135,22 +135,30 @@ def discrete_statespace(md: DiscreteModel):
     return control.ss(F, G, H, J, md.cfg.dt, inputs=list(EXT_SIGNALS), outputs=list(OUT_SIGNALS))
 
 
-def envelope_growth(env: np.ndarray, duration_total: float, window: float) -> np.ndarray:
-    """Slope (1/s) of log envelope over the last ``window`` fraction of the segments."""
+def envelope_growth(env: np.ndarray, t0: float, t1: float, start: float, window: float) -> np.ndarray:
+    """Slope (1/s) of the log envelope over its segments that begin after ``start`` s and lie
+    in the last ``window`` fraction of the run [t0, t1]; NaN when fewer than 3 qualify
+    (the run is too short for a growth test: only the bound applies)."""
     nseg = env.shape[-1]
-    k0 = int(np.floor(nseg * (1 - window)))
-    seg_t = (np.arange(nseg) + 0.5) * duration_total / nseg
-    y = np.log(np.maximum(env[..., k0:], 1e-300))
-    x = seg_t[k0:]
+    edges = t0 + (t1 - t0) * np.arange(nseg + 1) / nseg
+    use = (edges[:-1] >= start - 1e-9) & (edges[:-1] >= t1 - window * (t1 - t0) - 1e-9)
+    if use.sum() < 3:
+        return np.full(env.shape[:-1], np.nan)
+    x = 0.5 * (edges[:-1] + edges[1:])[use]
     x = x - x.mean()
+    y = np.log(np.maximum(env[..., use], 1e-300))
     return np.sum((y - y.mean(axis=-1, keepdims=True)) * x, axis=-1) / np.sum(x * x)
 
 
-def simulated_verdict(alive: np.ndarray, env: np.ndarray, duration_total: float, growth_rate: float,
-                      window: float) -> dict:
-    """Per-seed divergence: bound left (``~alive``) or envelope growth above ``growth_rate``."""
-    slope = envelope_growth(env, duration_total, window)
-    diverged = (~alive) | (slope > growth_rate)
+def simulated_verdict(alive: np.ndarray, env: np.ndarray, cfg) -> dict:
+    """Per-seed divergence: bound left (``~alive``) or envelope growth above
+    ``cfg.growth_rate`` (1/s) after ``cfg.growth_start`` s, over the last
+    ``cfg.growth_window`` of the run [R: all three are SimConfig parameters]."""
+    t0 = -cfg.lead_in
+    t1 = cfg.steps * cfg.dt - cfg.lead_in
+    slope = envelope_growth(env, t0, t1, cfg.growth_start, cfg.growth_window)
+    grows = np.where(np.isfinite(slope), slope > cfg.growth_rate, False)
+    diverged = (~alive) | grows
     return {"diverged": diverged, "unstable_fraction": float(diverged.mean()) if diverged.size else 0.0,
             "growth_slope": slope}
 

@@ -62,13 +62,12 @@ def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAN
     wall = time.perf_counter() - t0
     om = r.omega
     iB = len(cfgs)
-    total_T = cfgs[0].steps * cfgs[0].dt
     pr_floor = per_record_metric(r.C[0], r.U[0], r.alive[0], r.C[iB], r.U[iB], r.alive[iB], om, band)
     floor = ensemble_metric(r.C[0], r.U[0], r.alive[0], r.C[iB], r.U[iB], r.alive[iB], om, band)["metric"]
     rows, hq = [], {}
     for i, (n, cfg) in enumerate(zip(names, cfgs)):
         lin = linear_verdict(r.models[i])
-        sv = simulated_verdict(r.alive[i], r.env[i], total_T, cfg.growth_rate, cfg.growth_window)
+        sv = simulated_verdict(r.alive[i], r.env[i], cfg)
         ok = r.alive[i] & ~sv["diverged"]
         status = combined_status(lin["stable"], sv["unstable_fraction"])
         row = {

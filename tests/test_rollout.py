@@ -169,7 +169,7 @@ def test_diverging_configuration_is_flagged_and_isolated():
     both = simulate([good, bad], np.arange(6))
     alone = simulate([good], np.arange(6))
     assert not linear_verdict(both.models[1])["stable"]
-    sv = simulated_verdict(both.alive[1], both.env[1], bad.steps * bad.dt, bad.growth_rate, bad.growth_window)
+    sv = simulated_verdict(both.alive[1], both.env[1], bad)
     assert sv["unstable_fraction"] > 0.5
     for a in (both.C, both.U, both.rms_err, both.max_err, both.peak, both.env):
         assert np.all(np.isfinite(a))
