@@ -331,9 +331,10 @@ def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseD
     # diag(a/q), F = diag(q/(s/w_h+1)^(d+1)); tested): evaluated in the frequency domain on
     # a periodic grid long enough for every response to decay.  y_des = H(0)-part plus the
     # response of (H(s) - H(0))/s to the compactly supported rate of y_des; ydot_c = H ydot_des.
-    n_fft = int(2 ** np.ceil(np.log2(tg.size + int(round(90.0 / dt)))))
-    rate = np.zeros(n_fft)
-    rate[:tg.size] = ydes_rate(tg)
+    # the grid covers the whole maneuver (0-10 s) whatever the run length, plus 90 s for
+    # every response to decay before the periodic wrap
+    n_fft = int(2 ** np.ceil(np.log2(max(tg.size, int(round((lead_in + 10.0) / dt)) + 1) + int(round(90.0 / dt)))))
+    rate = ydes_rate(-lead_in + dt * np.arange(n_fft))
     R = np.fft.rfft(rate) * dt
     omega = 2 * np.pi * np.fft.rfftfreq(n_fft, dt)
     s_ = 1j * omega
