@@ -125,7 +125,7 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
                 ax.text(xi, 0.02, "Unstable", rotation=90, ha="center", va="bottom", fontsize=8)
         ax.set_xticks(x, labels)
         ax.set(ylabel="fidelity metric", title=title)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         ax.grid(alpha=0.3, axis="y")
         save(fig, fname)
     return paths
