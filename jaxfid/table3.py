@@ -22,7 +22,7 @@ from .configs import PAPER_METRIC, TABLE3, config_to_dict, table3_config
 from .metric import BAND, bootstrap_ci, ensemble_metric, per_record_metric
 from .stability import combined_status, linear_verdict, simulated_verdict
 
-__all__ = ["COLUMNS", "run_table3", "write_table3", "format_table3", "DEFAULT_SEEDS", "NOMINAL_B_OFFSET", "versions"]
+__all__ = ["COLUMNS", "SUMMARY_KEYS", "summarize_configs", "run_table3", "write_table3", "format_table3", "DEFAULT_SEEDS", "NOMINAL_B_OFFSET", "versions"]
 
 DEFAULT_SEEDS = 128
 NOMINAL_B_OFFSET = 10**6  #: seeds of the independent nominal ensemble start here
@@ -41,6 +41,73 @@ def versions() -> dict:
     return {"jaxfid": __version__, "python": sys.version.split()[0], "jax": jax.__version__, "numpy": np.__version__,
             "scipy": scipy.__version__, "control": control.__version__, "platform": platform.platform(),
             "jax_backend": jax.default_backend()}
+
+
+#: Keys of one configuration's summary (:func:`summarize_configs`), in table order.
+SUMMARY_KEYS = ("status", "unstable_fraction", "linear_stable", "linear_spectral_radius", "linear_growth_per_s",
+                "seeds", "noise_floor", "noise_floor_mean", "rms_error_y_ft", "rms_error_h_ft", "metric",
+                "metric_roll", "metric_heave", "metric_mean", "metric_ci_low", "metric_ci_high")
+
+
+def summarize_configs(result, indices, nominal_index: int, nominal_B_index: int, band=BAND, *,
+                      linear=None) -> list[tuple[dict, np.ndarray | None]]:
+    """Status, stability and both metric versions of configurations of one rollout (SPEC 8).
+
+    Parameters
+    ----------
+    result : RolloutResult or any object with ``configs``, ``omega``, ``C``, ``U``,
+        ``alive``, ``env``, ``rms_err`` (leading axes config, seed) and, unless ``linear``
+        is given, ``models``.
+    indices : iterable of int
+        The configurations to summarise (indices into ``result``).
+    nominal_index, nominal_B_index : int
+        The nominal ensemble (same seeds as the configurations: ``metric``) and the
+        independent nominal ensemble (disjoint seeds: ``metric_mean`` and the noise floors).
+    band : (float, float)
+        Metric frequency range, rad/s.
+    linear : sequence of dict, optional
+        Precomputed :func:`linear_verdict` per entry of ``result`` (``None`` entries are
+        computed from ``result.models``).
+
+    Returns
+    -------
+    list of (summary, hqsf)
+        ``summary`` has the keys ``SUMMARY_KEYS``; ``hqsf`` is the configuration's
+        ensemble HQSF (2, n_omega) when it is stable, else None.  Unstable configurations
+        have empty (None) metric cells.
+    """
+    r = result
+    om = r.omega
+    i0, iB = nominal_index, nominal_B_index
+    pr_floor = per_record_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band)
+    floor = ensemble_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band)["metric"]
+    out = []
+    for i in indices:
+        cfg = r.configs[i]
+        lin = linear[i] if linear is not None and linear[i] is not None else linear_verdict(r.models[i])
+        sv = simulated_verdict(r.alive[i], r.env[i], cfg)
+        ok = r.alive[i] & ~sv["diverged"]
+        status = combined_status(lin["stable"], sv["unstable_fraction"])
+        row = {
+            "status": status, "unstable_fraction": sv["unstable_fraction"], "linear_stable": lin["stable"],
+            "linear_spectral_radius": lin["spectral_radius"], "linear_growth_per_s": lin["growth_per_s"],
+            "seeds": int(r.C[i].shape[0]), "noise_floor": floor, "noise_floor_mean": float(np.nanmean(pr_floor)),
+            "rms_error_y_ft": float(np.mean(r.rms_err[i, ok, 0])) if ok.any() else None,
+            "rms_error_h_ft": float(np.mean(r.rms_err[i, ok, 1])) if ok.any() else None,
+        }
+        h = None
+        if status == "stable" and ok.sum() >= 2:
+            em = ensemble_metric(r.C[i], r.U[i], ok, r.C[i0], r.U[i0], r.alive[i0], om, band)
+            pr = per_record_metric(r.C[i], r.U[i], ok, r.C[iB], r.U[iB], r.alive[iB], om, band)
+            lo, hi = bootstrap_ci(pr)
+            row.update(metric=em["metric"], metric_roll=em["metric_roll"], metric_heave=em["metric_heave"],
+                       metric_mean=float(np.nanmean(pr)), metric_ci_low=lo, metric_ci_high=hi)
+            h = em["hqsf"]
+        else:
+            row.update(metric=None, metric_roll=None, metric_heave=None, metric_mean=None, metric_ci_low=None,
+                       metric_ci_high=None)
+        out.append(({k: row[k] for k in SUMMARY_KEYS}, h))
+    return out
 
 
 def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAND, chunk: int | None = None,
@@ -62,35 +129,17 @@ def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAN
     wall = time.perf_counter() - t0
     om = r.omega
     iB = len(cfgs)
-    pr_floor = per_record_metric(r.C[0], r.U[0], r.alive[0], r.C[iB], r.U[iB], r.alive[iB], om, band)
-    floor = ensemble_metric(r.C[0], r.U[0], r.alive[0], r.C[iB], r.U[iB], r.alive[iB], om, band)["metric"]
+    summ = summarize_configs(r, range(len(cfgs)), 0, iB, band)
     rows, hq = [], {}
-    for i, (n, cfg) in enumerate(zip(names, cfgs)):
-        lin = linear_verdict(r.models[i])
-        sv = simulated_verdict(r.alive[i], r.env[i], cfg)
-        ok = r.alive[i] & ~sv["diverged"]
-        status = combined_status(lin["stable"], sv["unstable_fraction"])
-        row = {
-            "config": n, "motion": cfg.motion, "dvar_pos": cfg.dvar_pos, "dvar_rate": cfg.dvar_rate, "ts": cfg.ts,
-            "del_m": cfg.del_m if cfg.motion != "static" else None, "del_v": cfg.del_v, "status": status,
-            "unstable_fraction": sv["unstable_fraction"], "linear_stable": lin["stable"],
-            "linear_spectral_radius": lin["spectral_radius"], "linear_growth_per_s": lin["growth_per_s"],
-            "seeds": int(n_seeds), "paper_metric": PAPER_METRIC[n],
-            "paper_status": "unstable" if PAPER_METRIC[n] is None else "stable",
-            "noise_floor": floor, "noise_floor_mean": float(np.nanmean(pr_floor)),
-            "rms_error_y_ft": float(np.mean(r.rms_err[i, ok, 0])) if ok.any() else None,
-            "rms_error_h_ft": float(np.mean(r.rms_err[i, ok, 1])) if ok.any() else None,
-        }
-        if status == "stable" and ok.sum() >= 2:
-            em = ensemble_metric(r.C[i], r.U[i], ok, r.C[0], r.U[0], r.alive[0], om, band)
-            pr = per_record_metric(r.C[i], r.U[i], ok, r.C[iB], r.U[iB], r.alive[iB], om, band)
-            lo, hi = bootstrap_ci(pr)
-            row.update(metric=em["metric"], metric_roll=em["metric_roll"], metric_heave=em["metric_heave"],
-                       metric_mean=float(np.nanmean(pr)), metric_ci_low=lo, metric_ci_high=hi)
-            hq[n] = em["hqsf"]
-        else:
-            row.update(metric=None, metric_roll=None, metric_heave=None, metric_mean=None, metric_ci_low=None,
-                       metric_ci_high=None)
+    for n, cfg, (s, h) in zip(names, cfgs, summ):
+        row = {"config": n, "motion": cfg.motion, "dvar_pos": cfg.dvar_pos, "dvar_rate": cfg.dvar_rate, "ts": cfg.ts,
+               "del_m": cfg.del_m if cfg.motion != "static" else None, "del_v": cfg.del_v}
+        for k in SUMMARY_KEYS:
+            row[k] = s[k]
+            if k == "seeds":
+                row.update(paper_metric=PAPER_METRIC[n], paper_status="unstable" if PAPER_METRIC[n] is None else "stable")
+        if h is not None:
+            hq[n] = h
         rows.append(row)
     from .hqsf import per_record_hqsf
 
