@@ -138,15 +138,12 @@ def make_all(out_dir, *, seeds: int = 32, remnant_seeds: int | None = None, quic
     res = run_table3(seeds, progress=progress)
     rec = nominal_records()
     paths = table3_figures(res, rec, out_dir)
-    try:
-        from .remnant_figures import make_figures as remnant_figures
-    except ImportError:
-        remnant_figures = None
-    if remnant_figures is not None:
-        kw = {"quick": quick}
-        if remnant_seeds is not None:
-            kw["seeds"] = remnant_seeds
-        paths += list(remnant_figures(out_dir, **kw))
+    from .remnant_figures import make_figures as remnant_figures
+
+    kw = {"quick": quick}
+    if remnant_seeds is not None:
+        kw["seeds"] = remnant_seeds
+    paths += list(remnant_figures(out_dir, **kw))
     try:
         from .sweep import sweep_figures
     except ImportError:

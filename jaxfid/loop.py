@@ -147,12 +147,13 @@ def loop_gain(net: Network, loop: str, omega, *, single_axis: bool = True) -> np
     return -H[:, core.index(brk + "__ret"), 0]
 
 
-def _k_pf_loop(pilot: PilotParams, axis: str, k: float, w: float) -> float:
+def _k_pf_loop(pilot: PilotParams, axis: str, k: float, w: float, complex_value: bool = False):
     p = replace(pilot, **{axis: replace(getattr(pilot, axis), K_PF=float(k))})
     other = "heave" if axis == "roll" else "roll"
     if getattr(p, other).K_PF is None:
         p = replace(p, **{other: replace(getattr(p, other), K_PF=1.0)})  # cut away: value unused
-    return abs(loop_gain(build_network(p, "perfect"), axis, [w])[0])
+    L = loop_gain(build_network(p, "perfect"), axis, [w])[0]
+    return L if complex_value else abs(L)
 
 
 def solve_k_pf(pilot: PilotParams, axis: str) -> float:
@@ -166,15 +167,24 @@ def solve_k_pf(pilot: PilotParams, axis: str) -> float:
         raise ValueError(f"solve_k_pf: unknown axis {axis!r}; expected one of {INNER}")
     wc = pilot.inner_crossover
     lo, hi = pilot.k_pf_range
-    ks = np.logspace(np.log10(lo), np.log10(hi), 61)
-    f = np.array([_k_pf_loop(pilot, axis, k, wc) - 1.0 for k in ks])
+    # Y_PF = K enters the loop as one scalar gain, so L(K) at fixed w is a linear
+    # fractional function (alpha + beta K) / (1 + gamma K): three evaluations fix it
+    # (a fourth checks it) and the crossover condition is then solved in closed form.
+    L = lambda k: _k_pf_loop(pilot, axis, k, wc, complex_value=True)
+    l0, l1, l2 = L(0.0), L(1.0), L(2.0)
+    beta, gamma = np.linalg.solve(np.array([[1.0, -l1], [2.0, -2.0 * l2]]), np.array([l1 - l0, l2 - l0]))
+    mob = lambda k: (l0 + beta * k) / (1.0 + gamma * k)
+    if abs(mob(5.0) - L(5.0)) > 1e-8 * abs(L(5.0)):
+        mob = L  # not linear fractional (should not happen): evaluate directly
+    ks = np.logspace(np.log10(lo), np.log10(hi), 2001)
+    f = np.array([abs(mob(k)) - 1.0 for k in ks])
     idx = np.nonzero(np.sign(f[:-1]) != np.sign(f[1:]))[0]
     if idx.size == 0:
         raise ValueError(
             f"K_PF ({axis}): no value in k_pf_range={pilot.k_pf_range} gives |L(j{wc})| = 1 "
             f"(|L| spans {f.min() + 1:.3g}..{f.max() + 1:.3g}); widen k_pf_range or change inner_crossover"
         )
-    roots = [scipy.optimize.brentq(lambda k: _k_pf_loop(pilot, axis, k, wc) - 1.0, ks[i], ks[i + 1], xtol=1e-14, rtol=1e-14) for i in idx]
+    roots = [scipy.optimize.brentq(lambda k: abs(mob(k)) - 1.0, ks[i], ks[i + 1], xtol=1e-15, rtol=1e-15) for i in idx]
     for r in roots:
         p = replace(pilot, **{axis: replace(getattr(pilot, axis), K_PF=r)})
         other = "heave" if axis == "roll" else "roll"

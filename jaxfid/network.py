@@ -203,10 +203,6 @@ class Network:
                 raise KeyError(f"network: cannot cut {s!r}: no element produces it")
         return Network(els)
 
-    def with_delays(self, taus: dict) -> "Network":
-        """Copy with the delays named in ``taus`` changed."""
-        return Network([replace(el, tau=taus[el.name]) if isinstance(el, Delay) and el.name in taus else el for el in self.elements])
-
     @property
     def delays(self) -> list[Delay]:
         return [e for e in self.elements if isinstance(e, Delay)]
@@ -214,9 +210,6 @@ class Network:
     @property
     def cues(self) -> list[Cue]:
         return [e for e in self.elements if isinstance(e, Cue)]
-
-    def signals_produced(self) -> set[str]:
-        return set(self._produced)
 
     # -- assembly ----------------------------------------------------------------
     def lti_blocks(self, *, delays: str = "port", cues: str = "off", pade_order: int = 4,

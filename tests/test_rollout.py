@@ -164,13 +164,14 @@ def test_float32_close_to_float64():
 def test_diverging_configuration_is_flagged_and_isolated():
     """Large motion with del_v = 0.3 s diverges: both verdicts say so, no NaN reaches any
     summary, and configuration 1 in the same batch is unaffected."""
-    good = table3_config("1", **SHORT)
-    bad = table3_config("1", del_v=0.3, name="diverging", **SHORT)
+    good = table3_config("1", duration=30.0)
+    bad = table3_config("1", del_v=0.3, name="diverging", duration=30.0)
     both = simulate([good, bad], np.arange(6))
     alone = simulate([good], np.arange(6))
     assert not linear_verdict(both.models[1])["stable"]
     sv = simulated_verdict(both.alive[1], both.env[1], bad)
-    assert sv["unstable_fraction"] > 0.5
+    assert sv["unstable_fraction"] > 0.5 and not both.alive[1].any()
+    assert both.alive[0].all()
     for a in (both.C, both.U, both.rms_err, both.max_err, both.peak, both.env):
         assert np.all(np.isfinite(a))
     np.testing.assert_allclose(both.C[0], alone.C[0], rtol=1e-12, atol=1e-12)
