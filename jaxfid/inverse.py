@@ -45,7 +45,7 @@ from .pilot import PilotParams
 
 __all__ = [
     "InverseDesign", "nominal_plant", "relative_degrees", "butterworth_q", "snell_decoupler",
-    "reflect_unstable", "design_inverse", "y_des", "Commands", "command_histories",
+    "reflect_unstable", "design_inverse", "y_des", "Commands", "command_histories", "noncausal_commands",
 ]
 
 INPUTS = ("y_c", "h_c")
@@ -319,40 +319,60 @@ def lp_at(design: "InverseDesign", w: float) -> np.ndarray:
     return np.stack([a_w / (s_ / design.w_h + 1) ** (di + 1) for di in design.d], axis=1)
 
 
+def _fft_grid(t0: float, dt: float, n_min: int):
+    """Periodic grid from ``t0`` covering the maneuver and 90 s of decay, and its spectrum
+    of the y_des rate."""
+    n_fft = int(2 ** np.ceil(np.log2(max(n_min, int(round((10.0 - t0) / dt)) + 1) + int(round(90.0 / dt)))))
+    R = np.fft.rfft(ydes_rate(t0 + dt * np.arange(n_fft))) * dt
+    omega = 2 * np.pi * np.fft.rfftfreq(n_fft, dt)
+    return n_fft, omega, R
+
+
+def _apply(H: np.ndarray, Hm0: np.ndarray, omega, R, n_fft, dt, t: np.ndarray):
+    """Outputs of H(s) (n_w, n_out, 2 axes) driven by y_des on both axes, sampled on ``t``
+    (the grid's first samples), and of s H(s) (the exact rates).  ``Hm0`` is the limit of
+    (H(s) - H(0))/s at s = 0."""
+    s_ = 1j * omega
+    Hm = np.empty_like(H)
+    Hm[1:] = (H[1:] - H[0][None]) / s_[1:, None, None]
+    Hm[0] = Hm0
+    both = lambda M: np.fft.irfft(M.sum(axis=-1) * R, n_fft)[:t.size] / dt
+    yd = y_des(t)
+    out = np.stack([yd * H[0, i].sum().real + both(Hm[:, i, :]) for i in range(H.shape[1])], axis=1)
+    rate = np.stack([both(H[:, i, :]) for i in range(H.shape[1])], axis=1)
+    return out, rate
+
+
+def _lp(design: "InverseDesign", omega, allpass: bool = True) -> np.ndarray:
+    s_ = 1j * np.asarray(omega, float)
+    a_w = design.allpass(s_) if (allpass and design.unstable_poles.size) else np.ones_like(s_)
+    return np.stack([a_w / (s_ / design.w_h + 1) ** (di + 1) for di in design.d], axis=1)
+
+
 def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseDesign | None = None,
                       pilot: PilotParams | None = None) -> Commands:
-    """y_c, ydot_c, h_c on ``steps`` samples from t = -lead_in (SPEC 7 steps 6-7)."""
+    """y_c, ydot_c, h_c on ``steps`` samples from t = -lead_in (SPEC 7 steps 6-7).
+
+    c = G_r F y_des with G_r F = P^-1 diag(a(s)/(s/w_h + 1)^(d_i+1)) (Snell's
+    P G_r = diag(a/q) and F = diag(q/(s/w_h+1)^(d+1)); tested), evaluated in the frequency
+    domain on a periodic grid that covers the whole maneuver and long enough for every
+    response to decay: y_des = H(0) part plus the response of (H(s) - H(0))/s to the
+    compactly supported rate of y_des; ydot_c = H ydot_des exactly.
+    """
     design = design or design_inverse(pilot)
     n_shift = int(round(lead_in / dt))
-    # generation grid: from -lead_in to the end plus the largest advance
-    tg = -lead_in + dt * np.arange(steps + n_shift)
+    tg = -lead_in + dt * np.arange(steps + n_shift)  # the run plus the largest advance
     yd = y_des(tg)
-    # c = G_r F y_des with G_r F = P^-1 diag(a(s) / (s/w_h + 1)^(d_i+1)) (Snell's P G_r =
-    # diag(a/q), F = diag(q/(s/w_h+1)^(d+1)); tested): evaluated in the frequency domain on
-    # a periodic grid long enough for every response to decay.  y_des = H(0)-part plus the
-    # response of (H(s) - H(0))/s to the compactly supported rate of y_des; ydot_c = H ydot_des.
-    # the grid covers the whole maneuver (0-10 s) whatever the run length, plus 90 s for
-    # every response to decay before the periodic wrap
-    n_fft = int(2 ** np.ceil(np.log2(max(tg.size, int(round((lead_in + 10.0) / dt)) + 1) + int(round(90.0 / dt)))))
-    rate = ydes_rate(-lead_in + dt * np.arange(n_fft))
-    R = np.fft.rfft(rate) * dt
-    omega = 2 * np.pi * np.fft.rfftfreq(n_fft, dt)
-    s_ = 1j * omega
-    a_w = design.allpass(s_) if design.unstable_poles.size else np.ones_like(s_)
-    lp = np.stack([a_w / (s_ / design.w_h + 1) ** (di + 1) for di in design.d], axis=1)  # (n_w, 2)
-    H = _freq_solve(design.P, omega, lp)  # (n_w, 2 cmds, 2 axes)
-    H0 = H[0]
-    Hm = np.empty_like(H)
-    Hm[1:] = (H[1:] - H0[None]) / s_[1:, None, None]
+    n_fft, omega, R = _fft_grid(-lead_in, dt, tg.size)
     eps = 1e-6
-    Hm[0] = (_freq_solve(design.P, np.array([eps]), lp_at(design, eps))[0] - H0) / (1j * eps)
-    both = lambda M: np.fft.irfft(M @ np.ones(2) * R, n_fft)[:tg.size] / dt
-    cmd = np.stack([yd * H0[i].sum().real + both(Hm[:, i, :]) for i in range(2)], axis=1)
-    cmd_d = np.stack([both(H[:, i, :]) for i in range(2)], axis=1)
+    lp = _lp(design, omega)
+    H = _freq_solve(design.P, omega, lp)  # (n_w, 2 cmds, 2 axes)
+    Hm0 = (_freq_solve(design.P, np.array([eps]), _lp(design, [eps]))[0] - H[0]) / (1j * eps)
+    cmd, cmd_d = _apply(H, Hm0, omega, R, n_fft, dt, tg)
     # predicted nominal response (P with Pade delays): y_i = a(s)/(s/w_h+1)^(d_i+1) y_des
-    pm = (lp - 1.0) / np.where(s_ == 0, 1.0, s_)[:, None]
-    pm[0] = (lp_at(design, eps)[0] - 1.0) / (1j * eps)
-    pred = np.stack([yd + np.fft.irfft(pm[:, i] * R, n_fft)[:tg.size] / dt for i in range(2)], axis=1)
+    Hp = lp[:, :, None] * np.eye(2)[None]
+    Hp0 = (_lp(design, [eps])[0][:, None] * np.eye(2) - Hp[0]) / (1j * eps)
+    pred, _ = _apply(Hp, Hp0, omega, R, n_fft, dt, tg)
     # advance per axis minimising the predicted tracking error over the run
     t_run = tg[:steps]
     shifts = []
@@ -366,3 +386,45 @@ def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseD
         yd[:steps], yd[:steps], (ky * dt, kh * dt), design,
         np.stack([pred[ky:ky + steps, 0], pred[kh:kh + steps, 1]], axis=1),
     )
+
+
+def _best_shift(pred: np.ndarray, yd: np.ndarray, start: int, steps: int, n_shift: int) -> int:
+    errs = [np.sqrt(np.mean((pred[start + k:start + k + steps] - yd[start:start + steps]) ** 2)) for k in range(n_shift + 1)]
+    return int(np.argmin(errs))
+
+
+def noncausal_commands(steps: int, dt: float, lead_in: float, *, design: InverseDesign | None = None,
+                       pilot: PilotParams | None = None, pre: float = 20.0) -> Commands:
+    """Independent check of the commands (SPEC 7): a non-causal frequency-domain inversion
+    of the same nominal loop with EXACT delays and the same proper filter,
+    c = P_exact(jw)^-1 diag(1/(s/w_h+1)^(d_i+1)) y_des -- no Pade, no reflection; the
+    filter's own lag (d+1)/w_h is removed by the same kind of advance as in
+    :func:`command_histories`.
+
+    The periodic grid starts ``pre`` s before the run, so the non-causal part of the
+    inverse (it anticipates the maneuver) is represented; the returned histories start at
+    t = -lead_in like :func:`command_histories`.
+    """
+    design = design or design_inverse(pilot)
+    pilot = solved_pilot(pilot)
+    net = build_network(pilot, "perfect", lateral="combined")
+    core = net.core(delays="port", cues="off")
+    n0 = int(round((pre - lead_in) / dt))
+    n_shift = int(round(lead_in / dt))
+    tg = -pre + dt * np.arange(steps + n0 + n_shift)
+    n_fft, omega, R = _fft_grid(-pre, dt, tg.size)
+    eps = 1e-6
+    # the open-port core has the kinematic integrators: evaluate "w = 0" just above it
+    w_all = np.concatenate([[eps], [1e-3 * eps], omega[1:]])
+    Pw = core.freqresp(w_all, externals=list(INPUTS))[:, [core.index(o) for o in OUTPUTS], :]
+    lp = _lp(design, w_all, allpass=False)
+    Hall = np.linalg.solve(Pw, np.eye(2)[None] * lp[:, None, :])
+    cmd, cmd_d = _apply(Hall[1:], (Hall[0] - Hall[1]) / (1j * eps), omega, R, n_fft, dt, tg)
+    Hp = lp[1:, :, None] * np.eye(2)[None]
+    pred, _ = _apply(Hp, (lp[0][:, None] * np.eye(2) - Hp[0]) / (1j * eps), omega, R, n_fft, dt, tg)
+    yd = y_des(tg)
+    ky, kh = (_best_shift(pred[:, i], yd, n0, steps, n_shift) for i in range(2))
+    sy, sh = slice(n0 + ky, n0 + ky + steps), slice(n0 + kh, n0 + kh + steps)
+    run = slice(n0, n0 + steps)
+    return Commands(tg[run], cmd[sy, 0], cmd_d[sy, 0], cmd[sh, 1], yd[run], yd[run], (ky * dt, kh * dt), design,
+                    np.stack([pred[sy, 0], pred[sh, 1]], axis=1))

@@ -283,7 +283,8 @@ def _save_atomic(path, **arrays):
 
 
 def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
-             chunk: int | None = None, omega=METRIC_OMEGA, progress=None, cache_dir=None) -> RolloutResult:
+             chunk: int | None = None, omega=METRIC_OMEGA, progress=None, cache_dir=None,
+             commands: Commands | None = None) -> RolloutResult:
     """Simulate configurations (same model switches, dt, duration) for ``seeds``.
 
     ``seeds`` is one array used by every configuration (common random numbers) or a list
@@ -314,7 +315,9 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     models = [build_discrete(c) for c in configs]
     lay, sys = stack_systems(models)
     sys = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt_) if np.asarray(a).dtype.kind == "f" else jnp.asarray(a), sys)
-    cmds = commands_for(c0)
+    cmds = commands if commands is not None else commands_for(c0)
+    if cmds.time.size != c0.steps:
+        raise ValueError(f"simulate: commands have {cmds.time.size} steps, the configuration {c0.steps}")
     inp = shared_inputs(cmds, c0.dt, lay.period, dt_)
     t_build = _time.perf_counter() - t0
     n_seeds = seeds.shape[1]

@@ -127,3 +127,21 @@ def test_commands_track_desired_trajectory(design):
     smooth = (np.abs(c.time + c.shift[0]) > 0.3) & (np.abs(c.time - 10 + c.shift[0]) > 0.3)
     assert np.max(np.abs(g - c.ydot_c)[smooth]) < 1e-3 * np.max(np.abs(c.ydot_c))
     assert 0.0 <= c.shift[0] <= 0.6 and 0.0 <= c.shift[1] <= 0.6
+
+
+def test_snell_commands_close_to_noncausal_exact_inversion():
+    """Independent check (SPEC 7): a non-causal frequency-domain inversion of the nominal
+    loop with exact delays (no Pade, no reflection) gives commands within 0.005 ft of
+    Snell's, and both track to a few thousandths of a foot RMS in the discrete cues-off
+    loop."""
+    from jaxfid.configs import table3_config
+    from jaxfid.inverse import noncausal_commands
+    from jaxfid.rollout import commands_for, simulate
+
+    cfg = table3_config("nominal", cues=False, duration=30.0)
+    nc = noncausal_commands(cfg.steps, cfg.dt, cfg.lead_in)
+    c = commands_for(cfg)
+    assert np.abs(c.y_c - nc.y_c).max() < 5e-3 and np.abs(c.h_c - nc.h_c).max() < 5e-3
+    r = simulate([cfg, cfg], [[0], [0]], commands=None)
+    r_nc = simulate([cfg], [0], commands=nc)
+    assert np.all(r.rms_err[0, 0] < 0.006) and np.all(r_nc.rms_err[0, 0] < 0.006)
