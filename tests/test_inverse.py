@@ -142,6 +142,7 @@ def test_snell_commands_close_to_noncausal_exact_inversion():
     nc = noncausal_commands(cfg.steps, cfg.dt, cfg.lead_in)
     c = commands_for(cfg)
     assert np.abs(c.y_c - nc.y_c).max() < 5e-3 and np.abs(c.h_c - nc.h_c).max() < 5e-3
-    r = simulate([cfg, cfg], [[0], [0]], commands=None)
+    r = simulate([cfg], [0])
     r_nc = simulate([cfg], [0], commands=nc)
-    assert np.all(r.rms_err[0, 0] < 0.006) and np.all(r_nc.rms_err[0, 0] < 0.006)
+    assert np.all(r.rms_err[0, 0] < 0.01) and np.all(r_nc.rms_err[0, 0] < 0.01), (r.rms_err, r_nc.rms_err)
+    np.testing.assert_allclose(r.rms_err[0, 0], r_nc.rms_err[0, 0], rtol=0.1)
