@@ -193,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_figures)
     from .calibrate import register_cli as _register_calibrate
     _register_calibrate(sub)
+    from .sweep import register_cli as _register_sweep
+    _register_sweep(sub)
     return ap
 
 
