@@ -700,8 +700,9 @@ def enable_devices(n: int | None) -> list:
         try:
             jax.config.update("jax_num_cpu_devices", int(n))
         except RuntimeError:
-            print("jaxfid sweep: --devices must be set before JAX starts; using the devices already there",
-                  file=sys.stderr)
+            if len(jax.devices()) < n:
+                print(f"jaxfid sweep: --devices {n}: JAX has started already with {len(jax.devices())} device(s); "
+                      f"using those", file=sys.stderr)
     devs = jax.devices()
     return devs[:max(1, int(n or 1))]
 
@@ -1056,9 +1057,12 @@ _LABELS = {"del_m": "motion delay $\\delta_m$ (s)", "del_v": "visual delay $\\de
 
 def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: str = "both", out=None,
                fix: dict | None = None, title: str | None = None) -> Path:
-    """Heat map of the metric over two swept parameters with the stability boundary
-    (unstable fraction 0.5 contour, linear verdict: spectral radius 1 contour), or, for one
-    parameter, the metric as a line with its 95% band.  Returns the PNG's path."""
+    """Heat map of the metric over two numeric swept parameters with the stability boundary
+    (unstable fraction 0.5 contour; linear verdict: spectral radius 1 contour; unstable
+    cells hatched), or, for one parameter, both metrics as lines with the per-record 95%
+    band (one line per value of a categorical second parameter such as ``motion``).
+    Further swept parameters are held at ``fix`` (default: their first value).
+    Returns the PNG's path (default ``DIR/map.png`` or ``DIR/line.png``)."""
     import matplotlib
 
     if "MPLBACKEND" not in os.environ:
@@ -1078,25 +1082,43 @@ def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: s
     for k in fix:
         if k not in names:
             raise ValueError(f"plot: --fix {k}: not a swept parameter ({names})")
-    two_d = study.grid == "full" and len(names) >= 2
-    if x is None:
-        x = names[0]
-    if two_d and y is None:
-        y = next(n for n in names if n != x)
-    others = [n for n in names if n not in (x, y)] if study.grid == "full" else []
+    pvals = dict(study.parameters)
+    is_num = lambda n: all(_is_num(v) for v in pvals[n])
+    series = None
+    if study.grid == "zip" or len(names) == 1:
+        two_d, x, y = False, x or names[0], None
+    else:
+        x = x or (y and next(n for n in names if n != y)) or names[0]
+        y = y or next(n for n in names if n != x)
+        two_d = is_num(x) and is_num(y)
+        if not two_d:  # a categorical parameter (motion kind, a switch): one line per value
+            if not is_num(x) and is_num(y):
+                x, y = y, x
+            series, y = y, None
+    others = [n for n in names if n not in (x, y, series)] if study.grid == "full" else []
     fixed = {}
     for n in others:
-        vals = dict(study.parameters)[n]
-        v = fix.get(n, vals[0])
-        fixed[n] = float(v) if isinstance(vals[0], float) else v
+        v = fix.get(n, pvals[n][0])
+        fixed[n] = float(v) if _is_num(pvals[n][0]) and not isinstance(v, bool) else v
     sel = [r for r in rows if all(_same(r[n], v) for n, v in fixed.items())]
     if not sel:
         raise ValueError(f"plot: no grid points with {fixed}")
     sub = ", ".join(f"{n}={v}" for n, v in fixed.items())
     head = title or f"{study.name}" + (f" ({sub})" if sub else "")
     b = study.base
-    head += (f" — {b.motion} motion, dvar {b.dvar_pos:g}" + (f"/{b.dvar_rate:g}" if b.dvar_rate != b.dvar_pos else "")
-             + f", ts {b.ts:g} s, {b.duration:g} s runs, {study.seeds.size} seeds")
+    swept = set(names)
+    bits = []
+    if "motion" not in swept:
+        bits.append(f"{b.motion} motion")
+    if not swept & {n for n in names if n.startswith("dvar")}:
+        bits.append(f"dvar {b.dvar_pos:g}" + (f"/{b.dvar_rate:g}" if b.dvar_rate != b.dvar_pos else ""))
+    for n, fmt in (("del_m", "del_m {:g} s"), ("del_v", "del_v {:g} s"), ("ts", "ts {:g} s"),
+                   ("duration", "{:g} s runs")):
+        if n not in swept:
+            bits.append(fmt.format(getattr(b, n)))
+    bits.append(f"{study.seeds.size} seeds")
+    if not title:
+        head += " — " + ", ".join(bits)
     outp = Path(out) if out else Path(out_dir) / ("map.png" if two_d else "line.png")
     if two_d:
         xs = sorted({r[x] for r in sel}, key=_sortkey)
@@ -1104,10 +1126,9 @@ def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: s
         grid = {(r[x], r[y]): r for r in sel}
         Z = lambda c: np.array([[_num(grid.get((xv, yv), {}).get(c)) for xv in xs] for yv in ys])
         fig, axs = plt.subplots(1, len(metrics), figsize=(6.4 * len(metrics), 6.0), squeeze=False)
-        allv = np.concatenate([Z(m).ravel() for m in metrics])
-        vmax = np.nanmax(allv) if np.isfinite(allv).any() else 1.0
         numeric = all(isinstance(v, float) for v in xs + ys)
         for ax, m in zip(axs[0], metrics):
+            vmax = np.nanmax(Z(m)) if np.isfinite(Z(m)).any() else 1.0
             Xc = np.array(xs, float) if numeric else np.arange(len(xs), dtype=float)
             Yc = np.array(ys, float) if numeric else np.arange(len(ys), dtype=float)
             ax.set_facecolor("0.82")
@@ -1151,28 +1172,37 @@ def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: s
         fig.legend(h, lab, loc="lower center", ncol=min(5, len(h)), fontsize=8, frameon=False)
         fig.suptitle(head, fontsize=10)
     else:
-        sel = sorted(sel, key=lambda r: _sortkey(r[x]))
-        xv = [r[x] for r in sel]
-        numeric = all(isinstance(v, float) for v in xv)
-        X = np.array(xv, float) if numeric else np.arange(len(xv), dtype=float)
-        fig, ax = plt.subplots(figsize=(7, 4.6))
-        if "metric_mean" in metrics:
-            lo = np.array([_num(r["metric_ci_low"]) for r in sel])
-            hi = np.array([_num(r["metric_ci_high"]) for r in sel])
-            ax.fill_between(X, lo, hi, color="C1", alpha=0.25, label="metric_mean 95% interval")
-            ax.plot(X, [_num(r["metric_mean"]) for r in sel], "o-", color="C1", label=_LABELS["metric_mean"])
-        if "metric" in metrics:
-            ax.plot(X, [_num(r["metric"]) for r in sel], "s-", color="C0", label=_LABELS["metric"])
-        ax.axhline(_num(sel[0]["noise_floor"]), color="C0", ls=":", lw=1, label="noise floor (metric)")
-        ax.axhline(_num(sel[0]["noise_floor_mean"]), color="C1", ls=":", lw=1, label="noise floor (metric_mean)")
-        uns = [i for i, r in enumerate(sel) if r["status"] == "unstable"]
-        for i in uns:
-            ax.axvspan(X[i] - 0.5 * _step(X), X[i] + 0.5 * _step(X), color="r", alpha=0.15, lw=0)
-        if uns:
-            ax.axvspan(0, 0, color="r", alpha=0.15, label="unstable")
+        fig, ax = plt.subplots(figsize=(7.5, 4.8))
+        groups = [(None, sel)] if series is None else \
+            [(sv, [r for r in sel if _same(r[series], sv)]) for sv in pvals[series]]
+        xv_all = sorted({r[x] for r in sel}, key=_sortkey)
+        numeric = all(isinstance(v, float) for v in xv_all)
+        pos = {v: (float(v) if numeric else float(i)) for i, v in enumerate(xv_all)}
+        for k, (sv, part) in enumerate(groups):
+            part = sorted(part, key=lambda r: _sortkey(r[x]))
+            if not part:
+                continue
+            X = np.array([pos[r[x]] for r in part])
+            tag = "" if series is None else f" ({series} = {sv})"
+            c_m, c_mm = (f"C{2 * k}", f"C{2 * k + 1}") if series is not None else ("C0", "C1")
+            if "metric_mean" in metrics:
+                lo = np.array([_num(r["metric_ci_low"]) for r in part])
+                hi = np.array([_num(r["metric_ci_high"]) for r in part])
+                ax.fill_between(X, lo, hi, color=c_mm, alpha=0.22, lw=0)
+                ax.plot(X, [_num(r["metric_mean"]) for r in part], "o-", color=c_mm,
+                        label=f"per record, mean, 95% band{tag}")
+            if "metric" in metrics:
+                ax.plot(X, [_num(r["metric"]) for r in part], "s--", color=c_m, label=f"ensemble HQSF{tag}")
+            uns = [pos[r[x]] for r in part if r["status"] == "unstable"]
+            if uns:
+                ax.plot(uns, np.zeros(len(uns)), "X", color="r", ms=9, clip_on=False,
+                        label="unstable" if k == 0 or series is None else None)
+        ax.axhline(_num(sel[0]["noise_floor"]), color="0.4", ls=":", lw=1, label="noise floor (ensemble)")
+        ax.axhline(_num(sel[0]["noise_floor_mean"]), color="0.4", ls="-.", lw=1, label="noise floor (per record)")
         if not numeric:
-            ax.set_xticks(X, [str(v) for v in xv])
+            ax.set_xticks(list(pos.values()), [str(v) for v in xv_all])
         ax.set(xlabel=_LABELS.get(x, x), ylabel="fidelity metric", title=head)
+        ax.title.set_fontsize(9)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -1217,44 +1247,58 @@ def _step(X):
 
 
 # -- figures --------------------------------------------------------------------------------
-DELAYS_STUDY = "experiments/study_delays.toml"
+_EXAMPLES = {"delays": ("experiments/study_delays.toml", "sweep_delm_delv"),
+             "dvar": ("experiments/study_dvar.toml", "sweep_dvar")}
 
 
-def _delays_raw() -> dict:
-    p = Path(__file__).resolve().parents[1] / DELAYS_STUDY
+def _example_raw(key: str) -> dict:
+    p = Path(__file__).resolve().parents[1] / _EXAMPLES[key][0]
     if p.is_file():
         return load_study(p)
-    # the example study's content, for an installed package without experiments/
-    return {"name": "delays", "base": "1", "grid": "full", "seeds": 64,
-            "parameters": {"del_m": {"start": 0.0, "stop": 0.15, "step": 0.015},
-                           "del_v": {"start": 0.0, "stop": 0.15, "step": 0.015}}}
+    # the example studies' content, for an installed package without experiments/
+    if key == "delays":
+        return {"name": "delays", "base": "1", "grid": "full", "seeds": 128,
+                "parameters": {"del_m": {"start": 0.0, "stop": 0.15, "step": 0.015},
+                               "del_v": {"start": 0.0, "stop": 0.15, "step": 0.015}}}
+    return {"name": "dvar", "base": {"base": "1"}, "grid": "full", "seeds": 64,
+            "parameters": {"motion": ["large", "small"], "dvar": [0.0, 0.05, 0.1, 0.15, 0.25, 0.35, 0.5]},
+            "outputs": {"keep": ["hqsf", "hqsf_per_record"]}}
 
 
 def sweep_figures(out_dir, *, quick: bool = False, progress=None, run_dir=None, log=None) -> list[Path]:
-    """The del_m x del_v map (``fig_sweep_delm_delv.png``) from ``experiments/study_delays.toml``.
+    """The sweep figures: the del_m x del_v map (``fig_sweep_delm_delv.png``, from
+    ``experiments/study_delays.toml``) and the dvar line (``fig_sweep_dvar.png``, from
+    ``experiments/study_dvar.toml``).
 
-    ``quick``: 4 x 4 grid (0-0.15 s in steps of 0.05 s), 2 seeds, 8 s runs, in a temporary
-    directory.  Otherwise the study as written, resumable in ``run_dir`` (default
-    ``results/sweep_delm_delv``).
+    ``quick``: delays on a 4 x 4 grid (0-0.15 s in steps of 0.05 s), dvar at 3 values,
+    2 seeds, 8 s runs, in a temporary directory.  Otherwise the studies as written,
+    resumable in ``run_dir`` (default ``results/``: ``sweep_delm_delv``, ``sweep_dvar``).
     """
-    raw = _delays_raw()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    png = out_dir / "fig_sweep_delm_delv.png"
-    if quick:
-        raw = dict(raw)
-        raw["parameters"] = {k: {"start": 0.0, "stop": 0.15, "step": 0.05} for k in ("del_m", "del_v")}
-        raw["seeds"] = 2
-        raw["base"] = {"base": "1", "duration": 8.0}
-        raw["run"] = {}
-        with tempfile.TemporaryDirectory() as td:
-            run_sweep(raw, td, progress=progress, log=log)
-            plot_study(td, out=png, title="del_m x del_v (quick: 4 x 4, 2 seeds, 8 s runs)")
-        return [png]
-    rd = Path(run_dir) if run_dir else Path("results") / "sweep_delm_delv"
-    run_sweep(resolve_study(raw, where=DELAYS_STUDY), rd, progress=progress, log=log)
-    plot_study(rd, out=png)
-    return [png]
+    paths = []
+    for key, fname in (("delays", "fig_sweep_delm_delv.png"), ("dvar", "fig_sweep_dvar.png")):
+        raw = _example_raw(key)
+        png = out_dir / fname
+        if quick:
+            raw = dict(raw)
+            if key == "delays":
+                raw["parameters"] = {k: {"start": 0.0, "stop": 0.15, "step": 0.05} for k in ("del_m", "del_v")}
+            else:
+                raw["parameters"] = {"motion": ["large", "small"], "dvar": [0.0, 0.1, 0.25]}
+            raw["seeds"] = 2
+            raw["base"] = {"base": "1", "duration": 8.0}
+            raw["outputs"] = {}
+            raw["run"] = {}
+            with tempfile.TemporaryDirectory() as td:
+                run_sweep(raw, td, progress=progress, log=log)
+                plot_study(td, out=png, title=f"{raw['name']} (quick: 2 seeds, 8 s runs)")
+        else:
+            rd = Path(run_dir) / key if run_dir else Path("results") / _EXAMPLES[key][1]
+            run_sweep(resolve_study(raw, where=_EXAMPLES[key][0]), rd, progress=progress, log=log)
+            plot_study(rd, out=png)
+        paths.append(png)
+    return paths
 
 
 # -- command line ---------------------------------------------------------------------------
@@ -1297,7 +1341,8 @@ def cmd_plot(args) -> int:
                   f"in {mc['visual_lead_better']}, motion-lead better in {mc['motion_lead_better']}, both unstable "
                   f"in {mc['both_unstable']}; only the visual-lead side stable in {mc['only_visual_lead_stable']}, "
                   f"only the motion-lead side in {mc['only_motion_lead_stable']}; mean metric gain over "
-                  f"{mc['stable_pairs']} pairs stable on both sides: {mc['mean_metric_gain']:.3f}")
+                  f"{mc['stable_pairs']} pairs stable on both sides (motion-lead minus visual-lead): ensemble "
+                  f"metric {mc['mean_metric_gain']:+.3f}, per-record metric_mean {mc['mean_metric_mean_gain']:+.3f}")
     return 0
 
 
