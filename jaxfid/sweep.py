@@ -49,7 +49,6 @@ conclusion that visual cues should lead motion cues.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import hashlib
 import io
 import itertools
