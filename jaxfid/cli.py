@@ -65,16 +65,14 @@ def _progress(label):
 
 
 def _set_devices(n):
-    if n and n > 1:
-        import os
+    """``--devices N``: N host devices on a CPU, before jax starts (see jaxfid.devices)."""
+    from .devices import set_host_devices
 
-        flag = f"--xla_force_host_platform_device_count={int(n)}"
-        if "jax" in sys.modules:
-            print("jaxfid: --devices must be set before jax starts; ignored", file=sys.stderr)
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    set_host_devices(n)
 
 
 def cmd_simulate(args) -> int:
+    _set_devices(getattr(args, "devices", 0))
     from pathlib import Path
 
     import numpy as np
@@ -128,6 +126,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
+    _set_devices(getattr(args, "devices", 0))
     from pathlib import Path
 
     from .figures import nominal_records, table3_figures
@@ -135,6 +134,11 @@ def cmd_reproduce(args) -> int:
 
     out = Path(args.out)
     print(f"jaxfid reproduce: Table 3, {args.seeds} seeds per configuration, {args.dtype}; writing to {out}", flush=True)
+    from .configs import TABLE3, table3_config
+    from .rollout import memory_note
+
+    print(memory_note(len(TABLE3) + 1, args.seeds, table3_config("nominal").steps, dtype=args.dtype, chunk=args.chunk),
+          flush=True)
     res = run_table3(args.seeds, dtype=args.dtype, chunk=args.chunk, cache_dir=out / ".chunks",
                      progress=_progress("table 3 (14 configurations + independent nominal)"))
     paths = write_table3(res, out)

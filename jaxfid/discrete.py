@@ -101,6 +101,7 @@ class DiscreteSystem(NamedTuple):
     n_wf: np.ndarray  # steps per write-first line (>= 0)
     n_rf: np.ndarray  # steps per read-first line (>= 1)
     dvar: np.ndarray  # per hold
+    Cw: np.ndarray | None = None  # (n_wf, n): write-first line inputs C_w x (no feedthrough)
 
 
 def zoh(A: np.ndarray, B: np.ndarray, dt: float):
@@ -179,7 +180,9 @@ class DiscreteModel:
             t = np.zeros((N, len(rows)))
             t[:n] = self.C[rows].T
             Mh.append(np.vstack([t, self.D[rows].T]))
-        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy())
+        Cwp = np.zeros((lay.n_wf, N))
+        Cwp[:, :n] = Cw
+        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy(), Cwp)
 
 
 def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> DiscreteModel:
@@ -260,7 +263,7 @@ def stack_systems(models: list[DiscreteModel]):
         np.stack([s.M for s in systems]),
         tuple(np.stack([s.Mh[i] for s in systems]) for i in range(len(lay0.hold_levels))),
         np.stack([s.n_wf for s in systems]), np.stack([s.n_rf for s in systems]),
-        np.stack([s.dvar for s in systems]),
+        np.stack([s.dvar for s in systems]), np.stack([s.Cw for s in systems]),
     )
     layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf)
     return layout, stacked

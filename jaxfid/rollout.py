@@ -1,25 +1,38 @@
-"""The closed loop in discrete time: one ``jax.lax.scan``, batched over seeds and configurations.
+"""The closed loop in discrete time: nested ``jax.lax.scan``s, batched over seeds and configurations.
 
-Shape of the computation (dynamax style, SPEC 11, PERF.md):
+Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchmarks/``):
 
-* the outer scan runs over hold periods (``ts/dt`` steps); its body draws the cue-noise
-  multipliers of that hold (keys from (seed, channel, hold index): common random numbers
-  across configurations, batch sizes and chunkings), performs the sampling step and an
-  inner scan over the remaining steps of the period;
-* every step is a pure function doing one fused matrix product ``[x, u] @ M`` (states,
-  next write-first delay inputs, read-first delay inputs and the read-out signals);
-  sampling steps add one small product per hold level;
-* delay lines are ring buffers whose lengths are *arguments* (a configuration's delays
-  never cause a recompile); states are zero-padded to a common size;
-* the seed axis is an explicit batch (one GEMM per step for all seeds); configurations
-  are ``vmap``-ed on top;
-* by default only reductions leave the scan: single-frequency DFTs of c and u_m per axis
-  on the metric grid (SPEC 8), tracking-error moments, peak state, an envelope per
-  segment, the divergence flag and step.  Full records are opt-in.
+* **step blocks**: the linear part of ``block`` consecutive steps (4 at ts = 0.06 s) is
+  composed, per configuration and once per run, into one matrix (:class:`_Mats`): the
+  state, the delayed values the block reads from before itself and the held cues map to
+  the state at the block's end, every delay-line input and every read-out signal of its
+  steps.  A block is one matrix product ``[x, win] @ W``: a step costs 2 x 82 x 116 / 4
+  = 4756 flops against 4606 for the plain fused step ``[x, u] @ M`` of config 1, in one
+  GEMM large enough to run near the core's rate instead of four small ones;
+* **delay lines without copies**: line inputs are written, one contiguous update per
+  block, into a history buffer that holds the DFT block's steps after the last ``L``
+  steps before it (rebased once per DFT block, never a ring that wraps); a block reads
+  each group of lines sharing a delay (``del_v.*``, ``del_m.*``, ``tau0.*``) as one
+  contiguous window.  Delays shorter than a block are resolved inside its matrix, so
+  every delay of any length is an *argument*: no configuration causes a recompile;
+* **holds**: the outer scan runs over hold periods (``ts/dt`` steps); the first step of a
+  period samples the cues (levels fixed at build time), the multipliers are drawn from
+  keys of (seed, channel, hold index) -- common random numbers across configurations,
+  batch sizes and chunkings -- many holds at once, once per seed for all configurations
+  that share the seed;
+* **reductions inside the scan** (nothing grows with the number of steps): the
+  single-frequency DFTs of c and u_m per axis on the metric grid (SPEC 8), factored
+  (:func:`dft_basis`) and applied once per DFT block of about 300 steps; tracking-error
+  moments, peak state, an envelope per segment, the divergence flag and step.  Full
+  records are opt-in;
+* **cores and devices**: seeds run in tiles of ``tile`` (128 on a CPU) whose working set
+  stays in cache for the whole run, one (configuration, tile) after another; the seed
+  axis is sharded over every device with ``jax.shard_map`` (:mod:`jaxfid.devices`).
 
-A seed whose state leaves ``bound`` (or stops being finite) is marked diverged at the end
-of the hold period, its state is zeroed so that nothing overflows, and it is excluded
-from every summary; the rest of the batch goes on.
+A seed whose state leaves ``bound`` (or stops being finite) in a hold period is marked
+diverged from the end of that period on and excluded from every summary (the test of
+each period is applied at the end of its DFT block); its state is then zeroed, so that
+nothing overflows, and the rest of the batch goes on.
 """
 
 from __future__ import annotations
@@ -35,15 +48,27 @@ import numpy as np
 from .configs import SimConfig
 from .discrete import EXT_SIGNALS, OUT_SIGNALS, DiscreteModel, DiscreteSystem, Layout, build_discrete, config_pilot, stack_systems
 from .hqsf import METRIC_OMEGA
+from .devices import default_tile, put_seeds, seed_mesh, to_host
 from .inverse import Commands, command_histories, design_inverse
 from .visual_cue import clip_variance, noise_key
 
-__all__ = ["Reductions", "RolloutResult", "shared_inputs", "rollout", "simulate", "commands_for", "N_SEGMENTS", "seed_keys"]
+__all__ = ["Reductions", "RolloutResult", "shared_inputs", "rollout", "simulate", "commands_for", "N_SEGMENTS", "seed_keys",
+           "step_block", "delay_groups", "dft_basis", "seed_layout", "memory_estimate"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 _DFT_SIG = tuple(OUT_SIGNALS.index(s) for s in ("phi_c", "hdot_c", "u_m_roll", "u_m_heave"))
 _Y, _H = OUT_SIGNALS.index("y"), OUT_SIGNALS.index("h")
 _ENV_SIG = tuple(i for i, s in enumerate(OUT_SIGNALS) if s not in ("y", "h"))
+#: order of the signals inside the rollout: the DFT ones, the rest of the envelope ones, y, h
+_OUT_ORDER = _DFT_SIG + tuple(i for i in _ENV_SIG if i not in _DFT_SIG) + (_Y, _H)
+
+
+def _set_cols(a, cols, v):
+    """``a`` with columns ``cols`` (a static tuple) replaced by ``v``."""
+    cols = tuple(int(c) for c in cols)
+    if cols == tuple(range(cols[0], cols[0] + len(cols))):
+        return jax.lax.dynamic_update_slice_in_dim(a, v, cols[0], axis=1)
+    return a.at[:, np.array(cols)].set(v)
 
 
 class Reductions(NamedTuple):
@@ -60,13 +85,11 @@ class Reductions(NamedTuple):
 
 
 class _Carry(NamedTuple):
-    x: jnp.ndarray
-    wf_in: jnp.ndarray
-    buf_wf: jnp.ndarray
-    buf_rf: jnp.ndarray
-    held: jnp.ndarray
-    r: jnp.ndarray
-    k: jnp.ndarray
+    x: jnp.ndarray  # (B, n) state
+    hist: jnp.ndarray  # (B, n_wf + n_rf, L + K) delay-line inputs: L steps before the DFT block, then its K steps
+    held: jnp.ndarray  # (B, n_hold)
+    r: jnp.ndarray  # (B, n_hold) noise multipliers of the current hold
+    k: jnp.ndarray  # step counter
     red: Reductions
 
 
@@ -106,122 +129,400 @@ def shared_inputs(commands: Commands, dt: float, period: int, dtype=jnp.float64)
 
 
 def _gather_delay(buf, k, n, L):
+    """Ring-buffer read ``buf[:, (k - n) mod L, channel]`` (kept for tests and references)."""
     idx = jnp.mod(k - n, L)
     return buf[:, idx, jnp.arange(n.shape[0])]
 
 
-def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: float, clip: float,
-                 records: bool, sys: DiscreteSystem, keys, inp: SharedInputs):
-    """Rollout of one configuration for a batch of seeds (keys: (B, n_hold, 2))."""
-    dtype = sys.M.dtype
-    B = keys.shape[0]
-    n = lay.n
+# -- blocked step (PERF.md) -----------------------------------------------------------
+#: most steps in one step block (one matrix product advances a block)
+MAX_STEP_BLOCK = 4
+#: target steps per DFT block (the factored single-frequency DFT, see ``dft_basis``)
+DFT_BLOCK_STEPS = 300
+#: largest error of the factored DFT basis (its entries have modulus 1)
+DFT_TOL = 1e-14
+
+
+def step_block(period: int, max_block: int = MAX_STEP_BLOCK) -> int:
+    """Steps per step block: the largest divisor of the hold ``period`` up to ``max_block``
+    (4 for ts = 0.06 s at 5 ms: a block map of 4 steps has the fewest flops per step)."""
+    return max(b for b in range(1, max(1, min(period, max_block)) + 1) if period % b == 0)
+
+
+def delay_groups(lay: Layout, n_wf, n_rf) -> tuple:
+    """Runs of delay lines read with one window each: ``((start, stop), ...)`` over the
+    lines [write-first, read-first].  Lines of one element (``del_v.*``, ``del_m.*``,
+    ``tau0.*``) share their delay, so a step block reads each group's values from one
+    contiguous slice; a group whose delays differ in some configuration (``n_wf``,
+    ``n_rf``: arrays with a leading configuration axis) is split into single lines."""
+    names = [s.split(".")[0] for s in lay.wf_names + lay.rf_names]
+    steps = np.concatenate([np.atleast_2d(np.asarray(n_wf)), np.atleast_2d(np.asarray(n_rf))], axis=1)
+    out, a = [], 0
+    for b in range(1, len(names) + 1):
+        if b == len(names) or names[b] != names[a]:
+            if np.all(steps[:, a:b] == steps[:, a:a + 1]):
+                out.append((a, b))
+            else:
+                out.extend((i, i + 1) for i in range(a, b))
+            a = b
+    return tuple(out)
+
+
+def dft_basis(omega, dt: float, K: int, tol: float = DFT_TOL):
+    """Factored single-frequency DFT over a block of ``K`` steps (SPEC 8, streamed).
+
+    ``exp(-j omega_f i dt)`` (i < K) equals ``W1 @ W2`` to ``tol`` (absolute, entries of
+    modulus 1): W1[i, c] = exp(-j w_c i dt) at r Chebyshev nodes w_c spanning ``omega`` and
+    W2[c, f] the barycentric Lagrange weights of omega_f (real).  A block's DFT is thus its
+    exact DFT at r node frequencies, interpolated in frequency (over a short block the DFT
+    is a smooth function of frequency); r is the least even number that meets ``tol``
+    (30 for 300 steps at 5 ms and 0.1-10 rad/s, against 199 metric frequencies), so a step
+    costs 4 r instead of 4 n_omega flops per signal.  Returns ``W1r`` (K, 2 r), real, with
+    ``x @ W1r = [Re, Im](x @ W1)``, and ``W2`` (r, n_omega).
+    """
+    return _dft_basis(tuple(float(w) for w in np.ravel(omega)), float(dt), int(K), float(tol))
+
+
+@functools.lru_cache(maxsize=32)
+def _dft_basis(omega: tuple, dt: float, K: int, tol: float):
+    om = np.asarray(omega, float)
+    F = om.size
+    tau = np.arange(K) * dt
+    L = np.exp(-1j * np.outer(tau, om))
+    a, b = om.min(), om.max()
+    for r in range(2, F + 1, 2):
+        th = (2 * np.arange(r) + 1) * np.pi / (2 * r)
+        wc = 0.5 * (a + b) + 0.5 * (b - a) * np.cos(th)
+        d = om[None, :] - wc[:, None]
+        q = ((-1.0) ** np.arange(r) * np.sin(th))[:, None] / np.where(d == 0, 1.0, d)
+        W2 = q / q.sum(axis=0, keepdims=True)
+        for c, f in zip(*np.nonzero(d == 0)):
+            W2[:, f] = 0.0
+            W2[c, f] = 1.0
+        W1 = np.exp(-1j * np.outer(tau, wc))
+        # np.einsum without BLAS: a threaded zgemm can stall for seconds on a busy machine
+        if np.abs(np.einsum("kr,rf->kf", W1, W2) - L).max() <= tol:
+            return np.concatenate([W1.real, W1.imag], axis=1), W2
+    return np.concatenate([L.real, L.imag], axis=1), np.eye(F)
+
+
+class _Mats(NamedTuple):
+    """A configuration's step-block matrices.
+
+    One step: ``z = x @ X + g @ G + hr @ Hr + e @ E`` with z = [x_next, wf_in, rf_in, out],
+    g the delayed values (write-first lines of 0 steps folded into X: their output is
+    C_w x of the same step), hr = [held, held r], e the commands.  A block of ``Lb``
+    steps composes these: ``[x, win, hr] @ W + e_blk @ We = [x_end, line inputs by
+    (line, step), outputs by (signal, step)]``, where ``win[c, j]`` is line c's input at
+    step k - n_c + j (used for j < n_c; later values come from inside the block).
+    """
+
+    W: jnp.ndarray
+    We: jnp.ndarray
+    hold: tuple  # per level: (X, G, H, Mu, E) of the hold inputs
+
+
+def _block_map(lay: Layout, sys: DiscreteSystem, Lb: int) -> _Mats:
+    n, nwf, nh = lay.n, lay.n_wf, lay.n_hold
+    nd = nwf + lay.n_rf
     s_wf, s_rf, s_held, s_mult, s_ext = lay.u_slices()
-    om = jnp.asarray(omega, dtype)
-    nf = om.shape[0]
+    rows = lambda s: slice(n + s.start, n + s.stop)
+    dtype = sys.M.dtype
+    z0 = (sys.n_wf == 0).astype(dtype)
+    Cw = sys.Cw
+
+    def split(Mr):
+        w = Mr[rows(s_wf)]
+        X = Mr[:n] + Cw.T @ (z0[:, None] * w)  # wf_out = C_w x for 0-step lines
+        G = jnp.concatenate([(1.0 - z0)[:, None] * w, Mr[rows(s_rf)]], axis=0)
+        return X, G, Mr[rows(s_held)], Mr[rows(s_mult)], Mr[rows(s_ext)]
+
+    X, G, H, Mu, E = split(sys.M)
+    c = slice(n, n + nwf)  # the line inputs: C_w x of this step instead of the fused next ones
+    X = X.at[:, c].set(Cw.T)
+    G, H, Mu, E = (a.at[:, c].set(0.0) for a in (G, H, Mu, E))
+    Hr = jnp.concatenate([H, Mu], axis=0)
+    ne = E.shape[0]
+    D = n + nd * Lb + 2 * nh
+    steps = jnp.concatenate([sys.n_wf, sys.n_rf])
+    eye = lambda k, at, m: jnp.zeros((m, k), dtype).at[at + jnp.arange(k), jnp.arange(k)].set(1.0)
+    Qx, Qxe = eye(n, 0, D), jnp.zeros((ne * Lb, n), dtype)
+    Qhr = eye(2 * nh, n + nd * Lb, D)
+    win_col = n + jnp.arange(nd) * Lb
+    Z, Ze = [], []
+    for i in range(Lb):
+        unit = jnp.zeros((D, nd), dtype).at[win_col + i, jnp.arange(nd)].set(1.0)
+        inner, inner_e = jnp.zeros((D, nd), dtype), jnp.zeros((ne * Lb, nd), dtype)
+        for j in range(i):  # the value written at step j of this block, for lines with n_c = i - j
+            hit = (steps == i - j)[None, :]
+            inner = jnp.where(hit, Z[j][:, n:n + nd], inner)
+            inner_e = jnp.where(hit, Ze[j][:, n:n + nd], inner_e)
+        ext = (i < steps)[None, :]
+        Qg, Qge = jnp.where(ext, unit, inner), jnp.where(ext, 0.0, inner_e)
+        Zi = Qx @ X + Qg @ G + Qhr @ Hr
+        Zei = Qxe @ X + Qge @ G + eye(ne, ne * i, ne * Lb) @ E
+        Qx, Qxe = Zi[:, :n], Zei[:, :n]
+        Z.append(Zi)
+        Ze.append(Zei)
+
+    def assemble(Q, Zs):
+        lines = jnp.stack([z[:, n:n + nd] for z in Zs], axis=-1).reshape(Q.shape[0], nd * Lb)
+        outs = jnp.stack([z[:, n + nd + np.array(_OUT_ORDER)] for z in Zs], axis=-1).reshape(Q.shape[0], -1)
+        return jnp.concatenate([Q, lines, outs], axis=1)
+
+    return _Mats(assemble(Qx, Z), assemble(Qxe, Ze), tuple(split(Mh) for Mh in sys.Mh))
+
+
+def _dft_blocks(P: int, N: int):
+    """``(n_blocks, periods per block)`` for P hold periods of N steps (balanced)."""
+    nblk = -(-P // max(1, DFT_BLOCK_STEPS // N))
+    return nblk, -(-P // nblk)
+
+
+def _draw(keys, js, clip: float):
+    """Clipped standard normals of the holds ``js`` for keys (..., n_hold, 2): shape
+    (len(js), ..., n_hold), from (seed, channel, hold) only (common random numbers).
+    Drawn for many holds at once: one hold at a time, the generator's many small
+    operations would dominate the rollout."""
+    f = lambda kk, j: jax.random.normal(jax.random.fold_in(kk, j))
+    flat = keys.reshape(-1, keys.shape[-1])
+    z = jax.vmap(lambda j: jax.vmap(lambda kk: f(kk, j))(flat))(js)
+    return jnp.clip(z, -clip, clip).reshape((js.shape[0],) + keys.shape[:-1])
+
+
+def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: float, clip: float,
+                 records: bool, block: int, groups: tuple, sys: DiscreteSystem, noise, inp: SharedInputs):
+    """Rollout of one configuration for a batch of B seeds.
+
+    ``noise``: the seeds' keys (B, n_hold, 2), drawn from per DFT block, or their clipped
+    normals already drawn (P_padded, B, n_hold).
+
+    Two nested scans: DFT blocks (about ``DFT_BLOCK_STEPS`` steps) over hold periods.  A
+    hold period samples the cues once, at its first step, then advances its step blocks
+    of ``block`` steps, each one matrix product ``[x, win, hr] @ W`` (:class:`_Mats`):
+    the delayed values a block reads from before itself come from the history buffer (one
+    contiguous window per group of lines), its line inputs go back with one contiguous
+    update.  A period emits its weighted DFT signals and five numbers per seed (sum and
+    max of the squared tracking errors, envelope, max |state|); the DFT block then applies
+    the factored DFT, the divergence test of each of its periods and every summary at
+    once.  A seed found diverged in a period is excluded from that period on (as if it
+    were tested at each period's end) and its state is zeroed at the block's end.  Every
+    array is seeds-major.
+    """
+    dtype = sys.M.dtype
+    n, nwf, nrf, nh, N, no = lay.n, lay.n_wf, lay.n_rf, lay.n_hold, lay.period, lay.n_out
+    nd = nwf + nrf
+    Lb = block
+    if N % Lb:
+        raise ValueError(f"rollout: step block {Lb} does not divide the hold period {N}")
+    nsub = N // Lb
     P = inp.period.shape[0]
+    nblk, Gp = _dft_blocks(P, N)
+    Pp = nblk * Gp
+    K = Gp * N  # steps per DFT block
+    pre = jnp.issubdtype(noise.dtype, jnp.floating)
+    B = noise.shape[1] if pre else noise.shape[0]
+    L = max(lay.L_wf, lay.L_rf)  # history kept before a DFT block: >= every delay
+    W1r, W2 = dft_basis(omega, dt, K)
+    rk, nf = W2.shape
+    om = jnp.asarray(omega, dtype)
+    W1r = jnp.asarray(W1r * dt, dtype).reshape(Gp, nsub, Lb, 2 * rk)
+    W2 = jnp.asarray(W2, dtype)
     sqrt_dv = jnp.sqrt(sys.dvar / kappa).astype(dtype)
+    mt = _block_map(lay, sys, Lb)
+    HL = tuple(jnp.concatenate(h[:4], axis=0) for h in mt.hold)  # [x, g, held, held r] -> level inputs
+    steps = jnp.concatenate([sys.n_wf, sys.n_rf]).astype(jnp.int32)
+    a_out = n + nd * Lb
+    a_err = a_out + (no - 2) * Lb
 
-    def u_of(wf_out, rf_out, held, r, ext):
-        return jnp.concatenate([wf_out, rf_out, held, held * r, jnp.broadcast_to(ext, (B, ext.shape[-1]))], axis=-1)
+    # per-period inputs, padded to whole DFT blocks (padded periods have mask 0 and change no summary)
+    def padp(a, fill=None):
+        a = jnp.asarray(a)
+        if Pp == P:
+            return a
+        tail = jnp.repeat(a[-1:], Pp - P, axis=0) if fill is None else jnp.full((Pp - P,) + a.shape[1:], fill, a.dtype)
+        return jnp.concatenate([a, tail], axis=0)
 
-    def step(c: _Carry, ext, sample: bool, r_new):
-        buf_wf = jax.lax.dynamic_update_index_in_dim(c.buf_wf, c.wf_in, jnp.mod(c.k, lay.L_wf), axis=1)
-        wf_out = _gather_delay(buf_wf, c.k, sys.n_wf, lay.L_wf)
-        rf_out = _gather_delay(c.buf_rf, c.k, sys.n_rf, lay.L_rf)
-        held, r = c.held, c.r
-        if sample:
-            for lev, Mh in zip(lay.hold_levels, sys.Mh):
-                xu = jnp.concatenate([c.x, u_of(wf_out, rf_out, held, r, ext)], axis=-1)
-                held = held.at[:, np.array(lev)].set(xu @ Mh)
-            r = r_new
-        xu = jnp.concatenate([c.x, u_of(wf_out, rf_out, held, r, ext)], axis=-1)
-        z = xu @ sys.M
-        x_next = z[:, :n]
-        wf_next = z[:, n:n + lay.n_wf]
-        rf_in = z[:, n + lay.n_wf:n + lay.n_wf + lay.n_rf]
-        out = z[:, n + lay.n_wf + lay.n_rf:]
-        buf_rf = jax.lax.dynamic_update_index_in_dim(c.buf_rf, rf_in, jnp.mod(c.k, lay.L_rf), axis=1)
-        return c._replace(x=x_next, wf_in=wf_next, buf_wf=buf_wf, buf_rf=buf_rf, held=held, r=r, k=c.k + 1), out
+    ext = padp(inp.ext)  # (Pp, N, 3)
+    ydes = jnp.swapaxes(padp(inp.ydes).reshape(Pp, nsub, Lb, 2), -1, -2).reshape(Pp, nsub, 2 * Lb)
+    # the commands' part of each block; the tracking-error columns get -y_des, so the product gives y - y_des
+    e_blk = (ext.reshape(Pp, nsub, Lb * ext.shape[-1]) @ mt.We).at[:, :, a_err:].add(-ydes)  # (Pp, nsub, O)
+    e_hold = tuple(ext[:, 0] @ h[4] for h in mt.hold)  # (Pp, n_lev) per level
+    mask = padp(inp.mask, 0).reshape(Pp, nsub, 1, Lb)
+    jj = jnp.arange(Pp, dtype=jnp.int32)
+    tb = padp(inp.t)[::Gp, 0]  # (nblk,) start of each DFT block
+    cs, sn = jnp.cos(om * tb[:, None]), jnp.sin(om * tb[:, None])  # (nblk, nf)
+    blk = lambda a: a.reshape((nblk, Gp) + a.shape[1:])
+    seg1h = (jnp.arange(N_SEGMENTS)[None, :] == ((jj * N_SEGMENTS) // P)[:, None]).astype(dtype)  # (Pp, NSEG)
 
-    def draw(j):
-        if lay.n_hold == 0:
-            return jnp.zeros((B, 0), dtype)
-        z = jax.vmap(jax.vmap(lambda kk: jax.random.normal(jax.random.fold_in(kk, j))))(keys)
-        return (sqrt_dv[None, :] * jnp.clip(z, -clip, clip)).astype(dtype)
+    def window(hist, pos):
+        """(B, nd, Lb): each line's values from step k - n_c on (one slice per group)."""
+        s = (pos - steps).astype(jnp.int32)
+        z = jnp.int32(0)
+        w = [jax.lax.dynamic_slice(hist, (z, jnp.int32(a), s[a]), (B, b - a, Lb)) for a, b in groups]
+        return jnp.concatenate(w, axis=1) if len(w) > 1 else w[0]
 
-    def period_body(c: _Carry, xs):
-        ext, t, ydes, mask, j = xs
-        r_new = draw(j)
-        c, o0 = step(c, ext[0], lay.n_hold > 0, r_new)
-        h0 = c.held
-        if lay.period > 1:
-            def inner(cc, e):
-                cc, o = step(cc, e, False, None)
-                return cc, (o, cc.held)
+    def period_body(c, xs):
+        e_p, eh_p, m, r_new = xs
+        x, hist, held, r, k, red = c
+        pos = L + jnp.mod(k, K)  # buffer position of step k
+        win = window(hist, pos)
+        if nh:
+            g0 = win[:, :, 0] * (steps > 0)  # 0-step lines: folded into the hold maps
+            for lev, H, he in zip(lay.hold_levels, HL, eh_p):
+                held = _set_cols(held, lev, jnp.concatenate([x, g0, held, held * r], axis=-1) @ H + he)
+            r = (sqrt_dv * r_new).astype(dtype)  # as drawn: float64 normals, scaled, then cast
+        hr = jnp.concatenate([held, held * r], axis=-1)
+        parts = []
+        for b in range(nsub):
+            if b:
+                win = window(hist, pos + b * Lb)
+            z = jnp.concatenate([x, win.reshape(B, nd * Lb), hr], axis=-1) @ mt.W + e_p[b]
+            x = z[:, :n]
+            hist = jax.lax.dynamic_update_slice(hist, z[:, n:a_out].reshape(B, nd, Lb),
+                                                (jnp.int32(0), jnp.int32(0), (pos + b * Lb).astype(jnp.int32)))
+            parts.append(z[:, a_out:])
+        o = jnp.stack(parts, axis=1).reshape(B, nsub, no, Lb) * m  # (B, nsub, n_out, Lb), padded steps 0
+        err = o[:, :, no - 2:]
+        stats = jnp.concatenate([jnp.sum(err * err, axis=(1, 3)), jnp.max(jnp.abs(err), axis=(1, 3)),
+                                 jnp.max(jnp.abs(o[:, :, :no - 2]), axis=(1, 2, 3))[:, None],
+                                 jnp.max(jnp.abs(x), axis=-1)[:, None]], axis=-1)  # (B, 6)
+        rec = (o, held) if records else None
+        return _Carry(x, hist, held, r, k + N, red), (o[:, :, :4], stats, rec)
 
-            c, (orest, hrest) = jax.lax.scan(inner, c, ext[1:])
-            outs = jnp.concatenate([o0[None], orest], axis=0)  # (N, B, n_out)
-            helds = jnp.concatenate([h0[None], hrest], axis=0)  # (N, B, n_hold)
-        else:
-            outs = o0[None]
-            helds = h0[None]
+    def block_body(c, xs):
+        cb, sb, noise_b, pxs = xs
+        zb = noise_b if pre else _draw(noise, pxs[-1], clip)
+        k0 = c.k
+        c, (S, st, rec) = jax.lax.scan(period_body, c, pxs[:3] + (zb,))
+        j = pxs[-1]
+        real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
-        alive_f = red.alive.astype(dtype)
-        w = (mask * dt).astype(dtype)
-        ph = t[:, None] * om[None, :]
-        cw = jnp.cos(ph) * w[:, None]
-        sw = jnp.sin(ph) * w[:, None]
-        S = outs[:, :, _DFT_SIG] * alive_f[None, :, None]
-        dre = red.dft_re + jnp.einsum("nbs,nf->bsf", S, cw)
-        dim = red.dft_im - jnp.einsum("nbs,nf->bsf", S, sw)
-        err = jnp.stack([outs[:, :, _Y], outs[:, :, _H]], axis=-1) - ydes[:, None, :]  # (N, B, 2)
-        err = err * mask[:, None, None]
-        sse = red.sse + jnp.sum(err**2, axis=0) * alive_f[:, None]
-        maxerr = jnp.maximum(red.maxerr, jnp.max(jnp.abs(err), axis=0) * alive_f[:, None])
-        xabs = jnp.max(jnp.abs(c.x), axis=-1)
-        sig = jnp.maximum(jnp.max(jnp.abs(outs[:, :, _ENV_SIG]) * mask[:, None, None], axis=(0, 2)),
-                          jnp.max(jnp.abs(err), axis=(0, 2)))
-        bad = ~jnp.isfinite(xabs) | ~jnp.isfinite(sig) | (xabs > bound)
-        newly = red.alive & bad
-        alive = red.alive & ~bad
-        peak = jnp.where(alive, jnp.maximum(red.peak, xabs), red.peak)
-        seg = (j * N_SEGMENTS) // P
-        onehot = (jnp.arange(N_SEGMENTS) == seg).astype(dtype)
-        env = jnp.where(alive[:, None], jnp.maximum(red.env, onehot[None, :] * sig[:, None]), red.env)
-        dstep = jnp.where(newly, c.k, red.diverge_step)
-        keep = alive[:, None]
-        c = c._replace(
-            x=jnp.where(keep, c.x, 0.0), wf_in=jnp.where(keep, c.wf_in, 0.0),
-            buf_wf=jnp.where(keep[:, :, None], c.buf_wf, 0.0), buf_rf=jnp.where(keep[:, :, None], c.buf_rf, 0.0),
-            held=jnp.where(keep, c.held, 0.0),
-            red=Reductions(jnp.where(keep[:, :, None], dre, 0.0), jnp.where(keep[:, :, None], dim, 0.0),
-                           jnp.where(keep, sse, 0.0), jnp.where(keep, maxerr, 0.0), peak, env, alive, dstep),
-        )
-        return c, ((outs, helds) if records else None)
+        # the divergence test of each period, as if at its end: the first failing one kills the seed
+        sse_p, emax_p, sig_p, xabs_p = st[..., :2], st[..., 2:4], st[..., 4], st[..., 5]
+        sig_p = jnp.maximum(sig_p, jnp.max(emax_p, axis=-1))
+        bad = (~jnp.isfinite(xabs_p) | ~jnp.isfinite(sig_p) | (xabs_p > bound)) & real  # (Gp, B)
+        before = jnp.cumsum(bad, axis=0) - bad == 0  # no failure in an earlier period
+        ok = red.alive[None, :] & before & ~bad  # alive at this period's end
+        alive = red.alive & ~jnp.any(bad, axis=0)
+        newly = red.alive & ~alive
+        first = jnp.argmax(bad, axis=0)
+        okr = ok & real
+        peak = jnp.maximum(red.peak, jnp.max(jnp.where(okr, xabs_p, 0.0), axis=0))
+        env = jnp.maximum(red.env, jnp.max(jnp.where(okr[..., None], sig_p[..., None] * seg1h[j][:, None, :], 0.0), axis=0))
+        sse = jnp.where(alive[:, None], red.sse + jnp.sum(jnp.where(real[..., None], sse_p, 0.0), axis=0), 0.0)
+        maxerr = jnp.where(alive[:, None], jnp.maximum(red.maxerr, jnp.max(jnp.where(real[..., None], emax_p, 0.0), axis=0)), 0.0)
+        dstep = jnp.where(newly, (k0 + (first + 1) * N).astype(jnp.int32), red.diverge_step)
+        # the factored DFT: S (Gp, B, nsub, 4, Lb) weighted signals -> the block's DFT at the nodes, then on the grid
+        y = jnp.einsum("pbqsj,pqjr->bsr", S, W1r)
+        zz = y.reshape(B, 4, 2, rk) @ W2  # (B, 4, 2, nf): [Re, Im]
+        zre, zim = zz[:, :, 0], zz[:, :, 1]
+        keep = alive[:, None, None]
+        red = Reductions(jnp.where(keep, red.dft_re + zre * cb + zim * sb, 0.0),
+                         jnp.where(keep, red.dft_im + zim * cb - zre * sb, 0.0), sse, maxerr, peak, env, alive, dstep)
+        # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
+        keep = (alive & ~jnp.any(bad | (~real & (st[..., 5] > bound)), axis=0))
+        hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep[:, None, None], c.hist[:, :, K:K + L], 0.0), 0, axis=2)
+        kx = keep[:, None]
+        c = _Carry(jnp.where(kx, c.x, 0.0), hist, jnp.where(kx, c.held, 0.0), c.r, c.k, red)
+        return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
     red0 = Reductions(z(B, 4, nf), z(B, 4, nf), z(B, 2), z(B, 2), z(B), z(B, N_SEGMENTS),
                       jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32))
-    c0 = _Carry(z(B, n), z(B, lay.n_wf), z(B, lay.L_wf, lay.n_wf), z(B, lay.L_rf, lay.n_rf),
-                z(B, lay.n_hold), z(B, lay.n_hold), jnp.zeros((), jnp.int32), red0)
-    cT, outs = jax.lax.scan(period_body, c0, (inp.ext, inp.t, inp.ydes, inp.mask, inp.period))
+    c0 = _Carry(z(B, n), z(B, nd, L + K), z(B, nh), z(B, nh), jnp.zeros((), jnp.int32), red0)
+    pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(jj))
+    nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)
+    cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))
+    outs = None
     if records:
-        o, h = outs
-        outs = jnp.concatenate([o, h], axis=-1)
-        outs = outs.reshape((-1,) + outs.shape[2:])  # (steps_padded, B, n_out + n_hold)
+        o, h = rec  # (nblk, Gp, B, nsub, n_out, Lb), (nblk, Gp, B, n_hold)
+        o = jnp.transpose(o.reshape((Pp, B, nsub, no, Lb)), (0, 2, 4, 1, 3)).reshape(Pp * N, B, no)
+        o = o[..., np.argsort(_OUT_ORDER)]
+        o = o.at[..., np.array([_Y, _H])].add(padp(inp.ydes).reshape(Pp * N, 1, 2))  # y - y_des back to y, h
+        h = jnp.repeat(h.reshape((Pp, B, nh)), N, axis=0)
+        outs = jnp.concatenate([o, h], axis=-1)[:P * N]  # (steps_padded, B, n_out + n_hold)
     return cT.red, outs
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "omega", "dt", "bound", "kappa", "clip", "records"))
-def rollout(sys: DiscreteSystem, keys, inp: SharedInputs, *, lay: Layout, omega: tuple, dt: float,
-            bound: float, kappa: float, clip: float, records: bool = False):
-    """Rollout of stacked configurations (leading axis of ``sys`` and ``keys``)."""
-    f = functools.partial(_rollout_one, lay, omega, dt, bound, kappa, clip, records)
-    return jax.vmap(f, in_axes=(0, 0, None))(sys, keys, inp)
+def _rollout_local(one, tile, clip, sys: DiscreteSystem, keys, sets, inp: SharedInputs):
+    """The configurations x seeds of one device.
+
+    ``keys`` (U, B, n_hold, 2) are seed sets, ``sets`` (C,) the set of each configuration.
+    Without ``tile``: every seed at once, vmapped over configurations.  With ``tile``: one
+    tile of seeds after another, drawing its noise once for every configuration that
+    shares its seeds, then one configuration after another, so that a (configuration,
+    tile)'s working set stays in cache for its whole run.
+    """
+    U, Bl = keys.shape[:2]
+    C = sets.shape[0]
+    if tile is None or tile >= Bl:
+        return jax.vmap(one, in_axes=(0, 0, None))(sys, keys[sets], inp)
+    if Bl % tile:
+        raise ValueError(f"rollout: {Bl} seeds per device is not a multiple of the tile {tile}")
+    nt = Bl // tile
+    nblk, Gp = _dft_blocks(inp.period.shape[0], inp.ext.shape[1])
+    js = jnp.arange(nblk * Gp, dtype=jnp.int32)
+
+    def tile_item(t):
+        kt = jax.lax.dynamic_slice_in_dim(keys, t * tile, tile, axis=1)  # (U, tile, n_hold, 2)
+        zt = jnp.moveaxis(_draw(kt, js, clip), 0, 1)  # (U, P_padded, tile, n_hold)
+        return jax.lax.map(lambda c: one(jax.tree_util.tree_map(lambda a: a[c], sys), zt[sets[c]], inp),
+                           jnp.arange(C))
+
+    red, outs = jax.lax.map(tile_item, jnp.arange(nt))  # leading (nt, C, ...)
+    red = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, 1).reshape((C, Bl) + a.shape[3:]), red)
+    if outs is not None:  # (nt, C, steps, tile, k) -> (C, steps, Bl, k)
+        outs = jnp.transpose(outs, (1, 2, 0, 3, 4)).reshape((C, outs.shape[2], Bl, outs.shape[-1]))
+    return red, outs
+
+
+@functools.partial(jax.jit, static_argnames=("lay", "omega", "dt", "bound", "kappa", "clip", "records", "block",
+                                             "groups", "tile", "mesh"))
+def rollout(sys: DiscreteSystem, keys, inp: SharedInputs, sets=None, *, lay: Layout, omega: tuple, dt: float,
+            bound: float, kappa: float, clip: float, records: bool = False, block: int = 1,
+            groups: tuple | None = None, tile: int | None = None, mesh=None):
+    """Rollout of stacked configurations (leading axis of ``sys``).
+
+    ``keys`` (U, B, n_hold, 2): seed sets; ``sets`` (C,) int: each configuration's set
+    (default: one set per configuration).  ``block``: steps per step block
+    (:func:`step_block`; a divisor of the hold period).  ``groups``: delay lines read
+    together (:func:`delay_groups`; default: one by one).  ``tile``: seeds per tile (None:
+    all at once; see :mod:`jaxfid.devices`).  ``mesh``: a one-axis device mesh; the seed
+    axis is split over it (``jax.shard_map``, no communication: seeds are independent),
+    each device running its share.  Returns (Reductions (C, B, ...), records or None).
+    """
+    if sets is None:
+        sets = jnp.arange(keys.shape[0], dtype=jnp.int32)
+    groups = groups or tuple((i, i + 1) for i in range(lay.n_wf + lay.n_rf))
+    one = functools.partial(_rollout_one, lay, omega, dt, bound, kappa, clip, records, block, groups)
+    local = functools.partial(_rollout_local, one, tile, clip)
+    if mesh is None:
+        return local(sys, keys, sets, inp)
+    from jax.sharding import PartitionSpec as Ps
+
+    from .devices import SEED_AXIS
+
+    out_specs = (Ps(None, SEED_AXIS), Ps(None, None, SEED_AXIS) if records else None)
+    f = jax.shard_map(local, mesh=mesh, in_specs=(Ps(), Ps(None, SEED_AXIS), Ps(), Ps()), out_specs=out_specs,
+                      check_vma=False)
+    return f(sys, keys, sets, inp)
 
 
 # -- high level -----------------------------------------------------------------------
+def seed_layout(n_seeds: int, n_dev: int = 1, tile: int | None = -1):
+    """``(tile, padded seed count)`` for ``n_seeds`` over ``n_dev`` devices: each device
+    takes an equal share, split into equal tiles of at most ``tile`` seeds (default: the
+    backend's, :func:`jaxfid.devices.default_tile`)."""
+    tile = default_tile() if tile == -1 else tile
+    per = -(-n_seeds // n_dev)
+    if tile is None or per <= tile:
+        return None, per * n_dev
+    nt = -(-per // tile)
+    t = -(-per // nt)
+    return t, t * nt * n_dev
+
+
 @functools.lru_cache(maxsize=8)
 def _design(heave_yfs, roll_cue_on, lateral_text_reading, tau0, pade_order, w_q, w_h):
     from .discrete import pilot_for
@@ -321,16 +622,23 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     inp = shared_inputs(cmds, c0.dt, lay.period, dt_)
     t_build = _time.perf_counter() - t0
     n_seeds = seeds.shape[1]
-    chunk = chunk or n_seeds
+    mesh = seed_mesh()
+    ndev = 1 if mesh is None else mesh.size
+    chunk = chunk or auto_chunk(len(configs), n_seeds, c0.steps, records=records, dtype=dtype, n_omega=len(omega))
+    chunk = -(-n_seeds // -(-n_seeds // chunk))  # balanced; every chunk padded to one shape (one compile)
+    tile, n_pad = seed_layout(chunk, ndev)
     parts = []
     t_run = 0.0
+    c_compile = _compile_seconds()
     kw = dict(lay=lay, omega=tuple(float(w) for w in omega), dt=c0.dt, bound=c0.bound,
-              kappa=clip_variance(c0.clip), clip=c0.clip, records=records)
+              kappa=clip_variance(c0.clip), clip=c0.clip, records=records,
+              block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), mesh=mesh)
     if cache_dir is not None:
         import os
 
         os.makedirs(cache_dir, exist_ok=True)
     n_cached = 0
+    out = {"n": (len(configs), n_seeds)}  # the DFTs, filled chunk by chunk (no concatenated copies)
     for i0 in range(0, n_seeds, chunk):
         path = None
         if cache_dir is not None:
@@ -341,26 +649,31 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
                 z = np.load(path)
                 red = Reductions(*(z[f] for f in Reductions._fields))
                 outs = z["outs"] if records else None
-                parts.append((red, outs))
+                parts.append(_keep(red, outs, out, i0))
                 n_cached += 1
                 if progress:
                     progress(min(i0 + chunk, n_seeds), n_seeds)
                 continue
-        keys = jnp.stack([seed_keys(s[i0:i0 + chunk], lay.hold_channels) for s in seeds])
+        sc = seeds[:, i0:i0 + chunk]
+        nc = sc.shape[1]
+        if n_pad > nc:  # padded with copies of the last seed, dropped below
+            sc = np.concatenate([sc, np.repeat(sc[:, -1:], n_pad - nc, axis=1)], axis=1)
+        uniq, sets = np.unique(sc, axis=0, return_inverse=True)  # configurations sharing seeds share their noise
+        keys = put_seeds(np.stack([np.asarray(seed_keys(s, lay.hold_channels)) for s in uniq]), mesh)
         t1 = _time.perf_counter()
-        red, outs = rollout(sys, keys, inp, **kw)
-        red = jax.tree_util.tree_map(np.asarray, red)
-        outs = None if outs is None else np.asarray(outs)
+        red, outs = rollout(sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32), tile=tile, **kw)
+        red = jax.tree_util.tree_map(lambda a: to_host(a)[:, :nc], red)
+        outs = None if outs is None else to_host(outs)[:, :, :nc]
         t_run += _time.perf_counter() - t1
         if path is not None:
             extra = {"outs": outs} if records else {}
             _save_atomic(path, **red._asdict(), **extra)
-        parts.append((red, outs))
+        parts.append(_keep(red, outs, out, i0))
+        del red, outs
         if progress:
             progress(min(i0 + chunk, n_seeds), n_seeds)
     cat = lambda f: np.concatenate([getattr(p[0], f) for p in parts], axis=1)
-    dre, dim = cat("dft_re"), cat("dft_im")
-    dft = dre + 1j * dim
+    C, U = out["C"], out["U"]
     steps = cmds.time.size
     rec = None
     if records:
@@ -370,7 +683,77 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
             rec[s] = np.moveaxis(o[..., i], 1, 2)  # (cfg, B, steps)
         rec["held"] = np.moveaxis(o[..., len(OUT_SIGNALS):], 1, 2)  # (cfg, B, steps, n_hold)
     return RolloutResult(
-        configs, seeds, np.asarray(omega), dft[:, :, :2], dft[:, :, 2:], np.sqrt(cat("sse") / steps),
+        configs, seeds, np.asarray(omega), C, U, np.sqrt(cat("sse") / steps),
         cat("maxerr"), cat("peak"), cat("env"), cat("alive"), cat("diverge_step"), rec, models, cmds,
-        {"build_s": t_build, "run_s": t_run, "chunks_cached": n_cached},
+        {"build_s": t_build, "run_s": t_run, "compile_s": _compile_seconds() - c_compile, "chunks_cached": n_cached,
+         "chunk": int(chunk), "devices": int(ndev)},
     )
+
+
+def _keep(red: Reductions, outs, out: dict, i0: int):
+    """Copy a chunk's DFTs into the preallocated complex arrays of ``out``; return the rest."""
+    if "C" not in out:
+        ct = np.result_type(red.dft_re.dtype, np.complex64)
+        shape = out["n"] + (2, red.dft_re.shape[-1])
+        out["C"], out["U"] = np.empty(shape, ct), np.empty(shape, ct)
+    i1 = i0 + red.dft_re.shape[1]
+    out["C"][:, i0:i1].real, out["C"][:, i0:i1].imag = red.dft_re[:, :, :2], red.dft_im[:, :, :2]
+    out["U"][:, i0:i1].real, out["U"][:, i0:i1].imag = red.dft_re[:, :, 2:], red.dft_im[:, :, 2:]
+    return red._replace(dft_re=None, dft_im=None), outs
+
+
+#: memory the chunking keeps a run's working set (device arrays and their host copies) under
+CHUNK_BUDGET_BYTES = 256 * 2**20
+
+
+def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None = None, records: bool = False,
+                    dtype: str = "float64", n_omega: int = len(METRIC_OMEGA), n_hold: int = 5) -> dict:
+    """Bytes a :func:`simulate` run holds (issue 6): the results, which grow with seeds and
+    configurations only (the DFTs dominate: 4 signals x n_omega complex per seed and
+    configuration), and a chunk's working set (its outputs on the device and their host
+    copies; records, when asked for, grow with steps).  The per-tile scan state is below
+    a few MB and not counted; nor is the interpreter with jax loaded (about 0.5 GB).
+    """
+    item = 4 if dtype == "float32" else 8
+    per_seed_out = (2 * 4 * n_omega + 2 + 2 + 1 + N_SEGMENTS + 2) * item  # one configuration's reductions
+    rec = steps * (len(OUT_SIGNALS) + n_hold) * item if records else 0
+    result = n_cfg * n_seeds * (2 * 4 * n_omega * item + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
+    chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
+    work = 2 * n_cfg * chunk * (per_seed_out + rec)
+    return {"result_bytes": int(result), "chunk_bytes": int(work), "total_bytes": int(result + work), "chunk": chunk}
+
+
+def auto_chunk(n_cfg: int, n_seeds: int, steps: int, *, records: bool = False, dtype: str = "float64",
+               n_omega: int = len(METRIC_OMEGA), budget: int = CHUNK_BUDGET_BYTES) -> int:
+    """Seeds per chunk such that a chunk's working set stays under ``budget`` bytes (at
+    least 64 seeds, whole multiples of 64 below the total)."""
+    one = memory_estimate(n_cfg, 1, steps, chunk=1, records=records, dtype=dtype, n_omega=n_omega)["chunk_bytes"]
+    c = max(64, int(budget // max(one, 1)) // 64 * 64)
+    return int(min(n_seeds, c))
+
+
+def memory_note(n_cfg: int, n_seeds: int, steps: int, *, dtype: str = "float64", chunk: int | None = None,
+                records: bool = False) -> str:
+    """One line with :func:`memory_estimate` for a job, printed before it starts."""
+    chunk = chunk or auto_chunk(n_cfg, n_seeds, steps, records=records, dtype=dtype)
+    m = memory_estimate(n_cfg, n_seeds, steps, chunk=chunk, records=records, dtype=dtype)
+    mb = lambda b: f"{b / 2**20:.0f} MB"
+    return (f"memory estimate: {mb(m['total_bytes'])} = results {mb(m['result_bytes'])} ({n_cfg} configurations x "
+            f"{n_seeds} seeds, {dtype}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds), "
+            f"plus about 0.5 GB for Python and JAX")
+
+
+_COMPILE_S = [0.0]
+
+
+def _on_duration(event: str, seconds: float, **kw):
+    if event.startswith("/jax/core/compile/") or event.startswith("/jax/compilation_cache/"):
+        _COMPILE_S[0] += float(seconds)
+
+
+def _compile_seconds() -> float:
+    """Seconds jax has spent tracing, lowering and compiling in this process."""
+    return _COMPILE_S[0]
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)

@@ -1,0 +1,116 @@
+"""Every core and device: the seed axis sharded over ``jax.devices()`` (issue 6).
+
+On a CPU, XLA runs this engine's scan on about one core per device, so a 2-core machine
+needs two *host devices*; ``--xla_force_host_platform_device_count=N`` must be in
+``XLA_FLAGS`` before jax starts its backend (importing jax does not start it, the first
+computation does): :func:`set_host_devices` does that for ``--devices N``.  On a GPU, or
+across hosts after ``jax.distributed.initialize()``, the same code shards the seeds over
+whatever ``jax.devices()`` lists.
+
+Seeds are independent, so the rollout runs under ``jax.shard_map`` with no communication;
+results are gathered back to the host (``process_allgather`` when some shards live on
+other hosts).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import warnings
+
+import numpy as np
+
+__all__ = ["set_host_devices", "backend_started", "seed_mesh", "n_devices", "put_seeds", "to_host",
+           "default_tile", "SEED_AXIS", "CPU_TILE"]
+
+SEED_AXIS = "seeds"
+#: seeds per tile on a CPU: a tile's working set (state, step terms, delay history) stays
+#: in the core's cache for the whole run; a GPU takes every seed of a device at once
+CPU_TILE = 128
+
+
+def backend_started() -> bool:
+    """Whether jax has started a backend (after which XLA_FLAGS are ignored)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # noqa: BLE001 - private API: assume the worst
+        return True
+
+
+def set_host_devices(n: int | None) -> bool:
+    """Ask XLA for ``n`` CPU host devices (no-op for n <= 1).  Returns whether it applies:
+    False (with a warning) when jax's backend has already started."""
+    if not n or int(n) <= 1:
+        return True
+    if backend_started():
+        warnings.warn("jaxfid: host devices must be set before jax starts; --devices ignored", stacklevel=2)
+        return False
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
+    os.environ["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={int(n)}"])
+    if "jax" in sys.modules:  # the same through jax's own option (which wins over the flag when set)
+        try:
+            sys.modules["jax"].config.update("jax_num_cpu_devices", int(n))
+        except Exception:  # noqa: BLE001 - older jax: the flag alone does it
+            pass
+    return True
+
+
+@functools.lru_cache(maxsize=4)
+def _mesh(ids: tuple):
+    import jax
+    from jax.sharding import Mesh
+
+    by_id = {d.id: d for d in jax.devices()}
+    return Mesh(np.array([by_id[i] for i in ids]), (SEED_AXIS,))
+
+
+def seed_mesh():
+    """A one-axis mesh over every device, or None when there is only one."""
+    import jax
+
+    devs = jax.devices()
+    if len(devs) < 2:
+        return None
+    return _mesh(tuple(d.id for d in devs))
+
+
+def n_devices() -> int:
+    import jax
+
+    return len(jax.devices())
+
+
+def default_tile() -> int | None:
+    """Seeds per tile for the default backend (None: no tiling)."""
+    import jax
+
+    return CPU_TILE if jax.default_backend() == "cpu" else None
+
+
+def put_seeds(x: np.ndarray, mesh, axis: int = 1):
+    """``x`` (numpy, identical on every process) as a global array sharded on ``axis``."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    if mesh is None:
+        return jax.numpy.asarray(x)
+    spec = [None] * x.ndim
+    spec[axis] = SEED_AXIS
+    sh = NamedSharding(mesh, PartitionSpec(*spec))
+    return jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx])
+
+
+def to_host(a) -> np.ndarray:
+    """A (possibly sharded, possibly multi-host) array as one numpy array."""
+    if a is None:
+        return None
+    if getattr(a, "is_fully_addressable", True):
+        return np.asarray(a)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(a, tiled=True))
