@@ -1,0 +1,75 @@
+"""Table 3 job benchmark (issue 6): the whole ``jaxfid reproduce`` at 1000 seeds per configuration.
+
+    python benchmarks/table3.py            # 1000 seeds, the reproduce command (figures off)
+    python benchmarks/table3.py --quick    # CI smoke: 16 seeds, 5 s runs
+
+Runs ``jaxfid reproduce --seeds N --no-figures`` in this process on a fresh output folder
+(no cached chunks): 14 configurations and the independent nominal ensemble, the metric,
+both stability verdicts and the files.  Reports the wall time including compilation, the
+compile time alone (jax's own trace, lowering and backend-compile durations), and the
+process's peak resident memory.  The last line of output is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+
+
+def parse():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="CI smoke test: 16 seeds, 5 s runs")
+    ap.add_argument("--seeds", type=int, default=1000)
+    ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    ap.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
+    ap.add_argument("--figures", action="store_true", help="include the figures (off by default)")
+    return ap.parse_args()
+
+
+def main():
+    a = parse()
+    from jaxfid.devices import set_host_devices
+
+    set_host_devices(a.devices if a.devices is not None else (os.cpu_count() or 1))
+    import jax
+
+    from jaxfid import rollout
+    from jaxfid.cli import main as cli
+
+    load0 = os.getloadavg()[0]
+    c0 = rollout._compile_seconds()
+    out = tempfile.mkdtemp(prefix="jaxfid_bench_t3_")
+    t = time.perf_counter()
+    if a.quick:
+        from jaxfid.table3 import run_table3, write_table3
+
+        seeds = 16
+        res = run_table3(seeds, dtype=a.dtype, overrides={"duration": 5.0}, cache_dir=os.path.join(out, ".chunks"))
+        write_table3(res, out)
+        rc = 0
+    else:
+        seeds = a.seeds
+        argv = ["reproduce", "--seeds", str(seeds), "--dtype", a.dtype, "--out", out]
+        rc = cli(argv + ([] if a.figures else ["--no-figures"]))
+    wall = time.perf_counter() - t
+    compile_s = rollout._compile_seconds() - c0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    with open(os.path.join(out, "table3.json")) as f:
+        timing = json.load(f)["timing"]
+    print(f"table 3 job: {seeds} seeds per configuration, {a.dtype}, {jax.device_count()} {jax.default_backend()} "
+          f"device(s); wall {wall:.1f} s (compile {compile_s:.1f} s, simulate {timing.get('wall_s', float('nan')):.1f} s), "
+          f"peak RSS {peak:.0f} MB, load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; exit {rc}", file=sys.stderr)
+    line = {"wall_s": wall, "compile_s": compile_s, "peak_rss_mb": peak, "seeds": seeds, "dtype": a.dtype,
+            "devices": jax.device_count(), "simulate_s": timing.get("wall_s"), "chunk": timing.get("chunk"),
+            "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick)}
+    print(json.dumps(line, default=float))
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""The fast rollout (issue 6): same numbers as an independent NumPy loop, one compile per
+shape, identical sharded and unsharded runs, float32 within float64's intervals, memory
+bounded by chunking, and the factored DFT against the direct one."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from jaxfid import devices
+from jaxfid.configs import TABLE3, table3_config
+from jaxfid.discrete import build_discrete
+from jaxfid.rollout import auto_chunk, dft_basis, memory_estimate, memory_note, rollout, simulate
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+from reference import numpy_rollout  # noqa: E402
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+@pytest.fixture
+def small_tiles(monkeypatch):
+    """Tiles of 4 seeds, so that a few seeds exercise the tiled path (several tiles)."""
+    monkeypatch.setattr(devices, "CPU_TILE", 4)
+
+
+@pytest.mark.parametrize("name,kw", [
+    ("1", {}),  # every delay 10 steps (longer than a 4-step block)
+    ("8", {}),  # visual 5 steps, motion 15
+    ("nominal", {}),  # perfect motion: 0-step write-first lines, folded into the block map
+    ("1", {"del_v": 0.005, "del_m": 0.01, "name": "short"}),  # 1 and 2 steps: resolved inside a block
+    ("1", {"del_v": 0.3, "name": "diverging"}),  # leaves the bound: alive and divergence step
+])
+def test_rollout_equals_numpy_reference(name, kw, small_tiles):
+    """The JAX rollout (step blocks, group windows, factored DFT, tiles) gives the numbers
+    of benchmarks/reference.py -- a plain NumPy loop over steps with one fused [x, u] @ M
+    per step, ring buffers, holds in their levels and the same clipped multipliers -- to
+    1e-12 relative in the DFTs, tracking errors and envelope, and exactly in the
+    divergence flags and steps."""
+    cfg = table3_config(name, duration=4.0, **kw)
+    seeds = np.arange(10)
+    ref = numpy_rollout(build_discrete(cfg), seeds)
+    got = simulate([cfg], seeds)
+    assert np.array_equal(got.alive[0], ref["alive"])
+    assert np.array_equal(got.diverge_step[0], ref["diverge_step"])
+    for k, a in (("C", got.C[0]), ("U", got.U[0]), ("rms_err", got.rms_err[0]), ("max_err", got.max_err[0]),
+                 ("env", got.env[0]), ("peak", got.peak[0])):
+        if np.max(np.abs(ref[k])) > 0:
+            assert _rel(a, ref[k]) < 1e-12, (k, _rel(a, ref[k]))
+        else:
+            assert np.max(np.abs(a)) == 0, k
+
+
+def test_no_recompile_across_configurations_and_delays(small_tiles):
+    """Configurations of one shape (states padded to a multiple of 8: here 26 and 25
+    states) share one executable whatever their matrices, delays (0 steps, shorter than a
+    block, longer) or dvar: the jit cache does not grow (tiled path, 8 seeds in 2 tiles)."""
+    seeds = np.arange(8)
+    simulate([table3_config("2", duration=1.0)], seeds)
+    n0 = rollout._cache_size()
+    for name, kw in (("8", {}), ("12", {"dvar": (0.2,) * 5}), ("1", {"del_v": 0.01, "del_m": 0.005}),
+                     ("1", {"del_v": 0.0, "del_m": 0.0, "name": "no delays"}), ("4", {})):
+        simulate([table3_config(name, duration=1.0, **kw)], seeds)
+    assert rollout._cache_size() == n0
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    from jaxfid.devices import set_host_devices
+    assert set_host_devices(2)
+    import jax
+    import jaxfid.devices as D
+    import jaxfid.rollout as R
+    D.CPU_TILE = 3  # equal tiles either way: 2 x 2 per device, or 4 on one
+    from jaxfid.configs import table3_config
+    assert jax.device_count() == 2, jax.devices()
+    cfgs = [table3_config("1", duration=3.0), table3_config("11", duration=3.0)]
+    seeds = np.arange(12)
+    fields = ("C", "U", "rms_err", "max_err", "peak", "env", "alive", "diverge_step")
+    seen = []
+    orig = R.rollout
+    class Spy:
+        def __call__(self, *a, **k):
+            out = orig(*a, **k)
+            seen.append(len(out[0].alive.sharding.device_set))
+            return out
+        def __getattr__(self, n):
+            return getattr(orig, n)
+    R.rollout = Spy()
+    a = R.simulate(cfgs, seeds)
+    R.seed_mesh = lambda: None  # the same run on one device
+    b = R.simulate(cfgs, seeds)
+    R.rollout = orig
+    diff = {f: float(np.max(np.abs(np.asarray(getattr(a, f), float) - np.asarray(getattr(b, f), float)))) for f in fields}
+    print(json.dumps({"devices": seen, "diff": diff, "timing": [a.timing["devices"], b.timing["devices"]]}))
+""")
+
+
+def test_sharded_equals_unsharded():
+    """In a fresh interpreter with two host devices (set before jax starts), the seed
+    axis is split over both devices and the results equal the single-device run's
+    bit for bit (seeds are independent, no communication; with equal tiles each tile's
+    products are the same)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["devices"] == [2, 1], out
+    assert out["timing"] == [2, 1]
+    assert all(v == 0.0 for v in out["diff"].values()), out["diff"]
+
+
+def test_float32_table3_metrics_within_float64_intervals():
+    """float32 (the throughput option) gives every configuration the status of float64,
+    and its per-record metric lies in float64's 95% interval (16 seeds, 20 s runs)."""
+    from jaxfid.table3 import run_table3
+
+    kw = dict(overrides={"duration": 20.0})
+    a = run_table3(16, dtype="float64", **kw)
+    b = run_table3(16, dtype="float32", **kw)
+    for ra, rb in zip(a["rows"], b["rows"]):
+        assert ra["status"] == rb["status"], ra["config"]
+        if ra["metric_mean"] is None:
+            continue
+        assert ra["metric_ci_low"] <= rb["metric_mean"] <= ra["metric_ci_high"], (ra["config"], ra, rb)
+        assert abs(ra["metric"] - rb["metric"]) <= 0.5 * (ra["metric_ci_high"] - ra["metric_ci_low"]), ra["config"]
+
+
+def test_memory_estimate_and_chunking_for_8192_seeds():
+    """8192 seeds x (14 + 1) configurations at 60 s: the automatic chunk keeps the working
+    set under its budget and the whole estimate (results included) under 2 GB; results
+    grow with seeds, not with steps; the line reproduce prints names both parts."""
+    steps = table3_config("nominal").steps
+    n_cfg = len(TABLE3) + 1
+    ch = auto_chunk(n_cfg, 8192, steps)
+    m = memory_estimate(n_cfg, 8192, steps, chunk=ch)
+    assert 64 <= ch < 8192 and m["chunk_bytes"] <= 256 * 2**20
+    assert m["total_bytes"] < 2 * 2**30
+    assert memory_estimate(n_cfg, 8192, 10 * steps, chunk=ch)["result_bytes"] == m["result_bytes"]
+    note = memory_note(n_cfg, 8192, steps)
+    assert "memory estimate" in note and "results" in note and f"chunks of {ch} seeds" in note
+
+
+def test_factored_dft_equals_direct():
+    """The factored DFT basis (exact DFT at Chebyshev node frequencies, interpolated in
+    frequency) equals exp(-j w t) to 1e-14 on the metric grid and on an irregular grid."""
+    from jaxfid.hqsf import METRIC_OMEGA
+
+    for om, K in ((METRIC_OMEGA, 300), (METRIC_OMEGA, 36), (2 * np.pi * np.arange(3, 120, 7) / 100.0, 300)):
+        W1r, W2 = dft_basis(om, 0.005, K)
+        r = W2.shape[0]
+        W1 = W1r[:, :r] + 1j * W1r[:, r:]
+        direct = np.exp(-1j * np.outer(np.arange(K) * 0.005, om))
+        assert np.max(np.abs(np.einsum("kr,rf->kf", W1, W2) - direct)) <= 1e-14
+        if len(om) == len(METRIC_OMEGA) and K == 300:
+            assert r <= 40  # a fifth of the direct DFT's work
