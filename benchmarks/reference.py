@@ -23,7 +23,37 @@ from jaxfid.discrete import DiscreteModel
 from jaxfid.hqsf import METRIC_OMEGA
 from jaxfid.rollout import N_SEGMENTS, commands_for
 
-__all__ = ["numpy_rollout", "noise_multipliers", "naive_dlsim", "useful_flops"]
+__all__ = ["numpy_rollout", "noise_multipliers", "naive_dlsim", "useful_flops", "blas_threads"]
+
+
+class blas_threads:
+    """``with blas_threads(n):`` numpy's OpenBLAS on n threads (ctypes; a no-op when the
+    library is not found).  On a busy 2-core machine one thread is often faster for the
+    reference's small per-step products than two that wait for each other."""
+
+    def __init__(self, n: int):
+        self.n, self.lib, self.old = int(n), None, None
+        try:
+            import ctypes
+            import glob
+            import os
+
+            libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*"))
+            if libs:
+                lib = ctypes.CDLL(libs[0])
+                self.lib = (lib.scipy_openblas_set_num_threads64_, lib.scipy_openblas_get_num_threads64_)
+        except (OSError, AttributeError):
+            self.lib = None
+
+    def __enter__(self):
+        if self.lib:
+            self.old = self.lib[1]()
+            self.lib[0](self.n)
+        return self
+
+    def __exit__(self, *exc):
+        if self.lib and self.old:
+            self.lib[0](self.old)
 
 
 def useful_flops(md: DiscreteModel) -> int:
@@ -77,8 +107,8 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
     env_sig = [i for i in range(no) if i not in (iY, iH)]
     x = np.zeros((B, n), dtype)
     wf_in = np.zeros((B, nwf), dtype)
-    buf_wf = np.zeros((B, Lw, nwf), dtype)
-    buf_rf = np.zeros((B, Lr, nrf), dtype)
+    buf_wf = np.zeros((nwf, Lw, B), dtype)  # channel-major: a read is one row per line
+    buf_rf = np.zeros((nrf, Lr, B), dtype)
     held = np.zeros((B, nh), dtype)
     r = np.zeros((B, nh), dtype)
     xu = np.zeros((B, n + lay.m), dtype)
@@ -97,10 +127,10 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
         for i in range(N):
             k = j * N + i
             e = ext[min(k, steps - 1)]
-            buf_wf[:, k % Lw] = wf_in
+            buf_wf[:, k % Lw] = wf_in.T
             xu[:, :n] = x
-            xu[:, o_wf] = buf_wf[:, (k - n_wf) % Lw, a_wf]
-            xu[:, o_rf] = buf_rf[:, (k - n_rf) % Lr, a_rf]
+            xu[:, o_wf] = buf_wf[a_wf, (k - n_wf) % Lw].T
+            xu[:, o_rf] = buf_rf[a_rf, (k - n_rf) % Lr].T
             xu[:, o_h] = held
             xu[:, o_m] = held * r
             xu[:, o_e] = e
@@ -114,7 +144,7 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
             z = xu @ M
             x = z[:, :n]
             wf_in = z[:, n:n + nwf]
-            buf_rf[:, k % Lr] = z[:, n + nwf:n + nwf + nrf]
+            buf_rf[:, k % Lr] = z[:, n + nwf:n + nwf + nrf].T
             outs[i] = z[:, n + nwf + nrf:]
         # the period's reductions (SPEC 8): DFT on the metric grid, errors, envelope, divergence
         kk = j * N + np.arange(N)
@@ -124,7 +154,7 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
         E = np.concatenate([np.cos(ph), -np.sin(ph)], axis=1) * w[:, None]  # (N, 2 n_omega)
         af = alive.astype(dtype)
         S = outs[:, :, :4] * af[None, :, None]
-        dft += np.einsum("nbs,nf->bsf", S, E)
+        dft += (S.reshape(N, B * 4).T @ E).reshape(B, 4, -1)
         yd = ydes[np.minimum(kk, steps - 1)]
         err = (outs[:, :, [iY, iH]] - yd[:, None, :]) * real[:, None, None]
         sse += np.sum(err**2, axis=0) * af[:, None]
@@ -147,8 +177,8 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
         x = np.where(keep, x, 0.0)
         wf_in = np.where(keep, wf_in, 0.0)
         held = np.where(keep, held, 0.0)
-        buf_wf[~alive] = 0.0
-        buf_rf[~alive] = 0.0
+        buf_wf[:, :, ~alive] = 0.0
+        buf_rf[:, :, ~alive] = 0.0
     F = om.size
     d = dft[:, :, :F] + 1j * dft[:, :, F:]
     return {"C": d[:, :2], "U": d[:, 2:], "rms_err": np.sqrt(sse / steps), "max_err": maxerr, "peak": peak,

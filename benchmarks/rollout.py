@@ -64,20 +64,30 @@ from jaxfid.hqsf import METRIC_OMEGA  # noqa: E402
 from jaxfid.rollout import (commands_for, delay_groups, rollout, seed_keys, seed_layout, shared_inputs,  # noqa: E402
                             simulate, step_block)
 from jaxfid.visual_cue import clip_variance  # noqa: E402
-from reference import naive_dlsim, numpy_rollout, useful_flops  # noqa: E402
+from reference import blas_threads, naive_dlsim, numpy_rollout, useful_flops  # noqa: E402
 
 
-def gemm_rate(dtype: str, n: int, repeats: int) -> float:
-    """FLOP/s of a large numpy matrix product (the machine's BLAS, every core)."""
+def gemm_rate(dtype: str, n: int, repeats: int) -> dict:
+    """FLOP/s of a large numpy matrix product: on every core (BLAS threads), and one core's
+    rate times the cores (on a shared machine the threaded product can stall on a busy
+    core); ``rate`` is the larger, the roofline's denominator."""
     a = np.random.default_rng(0).random((n, n)).astype(dtype)
     b = np.random.default_rng(1).random((n, n)).astype(dtype)
-    a @ b
-    ts = []
-    for _ in range(max(3, repeats)):
-        t = time.perf_counter()
+
+    def med(k):
         a @ b
-        ts.append(time.perf_counter() - t)
-    return 2 * n**3 / float(np.median(ts))
+        ts = []
+        for _ in range(max(3, k)):
+            t = time.perf_counter()
+            a @ b
+            ts.append(time.perf_counter() - t)
+        return 2 * n**3 / float(np.median(ts))
+
+    cores = os.cpu_count() or 1
+    threaded = med(repeats)
+    with blas_threads(1):
+        one = med(repeats)
+    return {"threaded": threaded, "one_core_x_cores": one * cores, "rate": max(threaded, one * cores)}
 
 
 class Engine:
@@ -147,11 +157,14 @@ def main():
           f"useful flops per trajectory-step {flops} (unpadded step matrix {md.system().M.shape})", flush=True)
     res = {"config": a.config, "steps": base.steps, "devices": jax.device_count(), "backend": jax.default_backend(),
            "useful_flops_per_step": flops, "load_start": load0, "runs": []}
-    gemm = {}
+    gemm, res["gemm_flops"] = {}, {}
     for dt in dtypes:
-        gemm[dt] = gemm_rate(dt, 1024 if quick else 3072, repeats)
-        print(f"GEMM rate ({dt}, numpy {1024 if quick else 3072}^3, every core): {gemm[dt] / 1e9:.1f} GFLOP/s", flush=True)
-    res["gemm_flops"] = gemm
+        g = gemm_rate(dt, 1024 if quick else 3072, repeats)
+        gemm[dt] = g["rate"]
+        res["gemm_flops"][dt] = g
+        print(f"GEMM rate ({dt}, numpy {1024 if quick else 3072}^3): {g['threaded'] / 1e9:.1f} GFLOP/s on every core, "
+              f"{g['one_core_x_cores'] / 1e9:.1f} as one core x {os.cpu_count()}: roofline {gemm[dt] / 1e9:.1f} GFLOP/s",
+              flush=True)
 
     # throughput against seeds
     print(f"\n{'dtype':8s} {'seeds':>6s} {'tile':>5s} {'compile s':>9s} {'run s':>8s} {'traj-steps/s':>13s} "
@@ -203,17 +216,23 @@ def main():
     res["numpy_agreement"] = agree
     B_np = 1024
     seeds_np = np.arange(B_np)
-    t = time.perf_counter()
-    numpy_rollout(md_np, seeds_np)
-    t_np = time.perf_counter() - t
+    t_threads = {}
+    for nt in sorted({1, os.cpu_count() or 1}):  # the faster of one BLAS thread and all (noise drawn in both)
+        with blas_threads(nt):
+            t = time.perf_counter()
+            numpy_rollout(md_np, seeds_np)
+            t_threads[nt] = time.perf_counter() - t
+    t_np = min(t_threads.values())
     np_tsps = B_np * cfg_np.steps / t_np
     e = engine(cfg_np, B_np, "float64")
     t_jx = e.time(repeats)
     jx_tsps = B_np * cfg_np.steps / t_jx
     numpy_ratio = jx_tsps / np_tsps
-    print(f"NumPy reference ({B_np} seeds, {cfg_np.steps} steps, float64): {t_np:.2f} s, {np_tsps:.3g} traj-steps/s; "
+    print(f"NumPy reference ({B_np} seeds, {cfg_np.steps} steps, float64; s by BLAS threads: "
+          + ", ".join(f"{k}: {v:.2f}" for k, v in t_threads.items()) + f"): {t_np:.2f} s, {np_tsps:.3g} traj-steps/s; "
           f"engine on the same run {t_jx:.3f} s, {jx_tsps:.3g}: numpy_ratio {numpy_ratio:.1f}", flush=True)
-    res["numpy"] = {"seeds": B_np, "steps": cfg_np.steps, "seconds": t_np, "traj_steps_per_s": np_tsps,
+    res["numpy"] = {"seeds": B_np, "steps": cfg_np.steps, "seconds": t_np, "seconds_by_blas_threads": t_threads,
+                    "traj_steps_per_s": np_tsps,
                     "engine_traj_steps_per_s": jx_tsps, "ratio": numpy_ratio}
 
     # (b) the naive floor
