@@ -70,11 +70,13 @@ def _mesh(ids: tuple):
 
 
 def seed_mesh():
-    """A one-axis mesh over every device, or None when there is only one."""
+    """A one-axis mesh over every device, or None when there is only one or when the
+    caller has pinned the work to one device (``with jax.default_device(d)``, as a
+    chunk-parallel sweep does: it then runs there, unsharded)."""
     import jax
 
     devs = jax.devices()
-    if len(devs) < 2:
+    if len(devs) < 2 or getattr(jax.config, "jax_default_device", None) is not None:
         return None
     return _mesh(tuple(d.id for d in devs))
 
