@@ -144,10 +144,7 @@ def make_all(out_dir, *, seeds: int = 32, remnant_seeds: int | None = None, quic
     if remnant_seeds is not None:
         kw["seeds"] = remnant_seeds
     paths += list(remnant_figures(out_dir, **kw))
-    try:
-        from .sweep import sweep_figures
-    except ImportError:
-        sweep_figures = None
-    if sweep_figures is not None:
-        paths += list(sweep_figures(out_dir, quick=quick, progress=progress))
+    from .sweep import sweep_figures
+
+    paths += list(sweep_figures(out_dir, quick=quick, progress=progress))
     return paths
