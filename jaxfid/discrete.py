@@ -26,7 +26,7 @@ compiled rollout; the :class:`Layout` (shapes, orders) is static.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import control

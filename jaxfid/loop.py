@@ -19,7 +19,7 @@ Loop names: inner ``roll``, ``heave``; outer ``y``, ``h``.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import control
 import numpy as np

@@ -21,7 +21,7 @@ the relative degrees for inverse dynamics and the discrete rollout all read it.
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import control
 import numpy as np

@@ -562,10 +562,14 @@ def normalized_psd(e, n_eff, dt: float, nperseg: int):
     return omega, jnp.mean(P / ms, axis=0)
 
 
+#: [R] a seed of the remnant task counts as diverged when its displayed error exceeds
+#: this factor times (1 + the command's peak); such seeds are left out of the PSD.
+DIVERGENCE_FACTOR = 1e6
+
+
 @functools.lru_cache(maxsize=None)
 def _psd_db_fn(n_delay, n_hold, dt, clip, n_skip, nperseg):
     """jit-compiled (mats, c, dvar, w_f, keys) -> (omega, psd_db, finite-flag per seed)."""
-    import jax
     import jax.numpy as jnp
 
     roll = _batched(n_delay, n_hold, dt, clip)
@@ -574,7 +578,7 @@ def _psd_db_fn(n_delay, n_hold, dt, clip, n_skip, nperseg):
         out = roll(mats, c, dvar, w_f, keys)
         e, ne = out.e[:, n_skip:], (out.e_hat - out.e)[:, n_skip:]
         omega, P = normalized_psd(e, ne, dt, nperseg)
-        ok = jnp.all(jnp.isfinite(out.e), axis=-1) & (jnp.max(jnp.abs(out.e), axis=-1) < 1e6 * (1.0 + jnp.max(jnp.abs(c))))
+        ok = jnp.all(jnp.isfinite(out.e), axis=-1) & (jnp.max(jnp.abs(out.e), axis=-1) < DIVERGENCE_FACTOR * (1.0 + jnp.max(jnp.abs(c))))
         return omega, 10.0 * jnp.log10(P), ok
 
     return f

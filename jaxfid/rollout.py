@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .configs import SimConfig
-from .discrete import EXT_SIGNALS, OUT_SIGNALS, DiscreteModel, DiscreteSystem, Layout, build_discrete, config_pilot, stack_systems
+from .discrete import OUT_SIGNALS, DiscreteSystem, Layout, build_discrete, stack_systems
 from .hqsf import METRIC_OMEGA
 from .devices import default_tile, put_seeds, seed_mesh, to_host
 from .inverse import Commands, command_histories, design_inverse
