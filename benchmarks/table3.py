@@ -28,6 +28,8 @@ def parse():
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
     ap.add_argument("--figures", action="store_true", help="include the figures (off by default)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="run length, s (default the configurations' 60 s; memory does not depend on it)")
     return ap.parse_args()
 
 
@@ -55,6 +57,7 @@ def main():
     else:
         seeds = a.seeds
         argv = ["reproduce", "--seeds", str(seeds), "--dtype", a.dtype, "--out", out]
+        argv += [] if a.duration is None else ["--duration", str(a.duration)]
         rc = cli(argv + ([] if a.figures else ["--no-figures"]))
     wall = time.perf_counter() - t
     compile_s = rollout._compile_seconds() - c0
@@ -66,6 +69,7 @@ def main():
           f"peak RSS {peak:.0f} MB, load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; exit {rc}", file=sys.stderr)
     line = {"wall_s": wall, "compile_s": compile_s, "peak_rss_mb": peak, "seeds": seeds, "dtype": a.dtype,
             "devices": jax.device_count(), "simulate_s": timing.get("wall_s"), "chunk": timing.get("chunk"),
+            "dft_store": timing.get("dft_store"), "duration_s": a.duration,
             "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick)}
     print(json.dumps(line, default=float))
     return rc

@@ -137,9 +137,10 @@ def cmd_reproduce(args) -> int:
     from .configs import TABLE3, table3_config
     from .rollout import memory_note
 
-    print(memory_note(len(TABLE3) + 1, args.seeds, table3_config("nominal").steps, dtype=args.dtype, chunk=args.chunk),
-          flush=True)
-    res = run_table3(args.seeds, dtype=args.dtype, chunk=args.chunk, cache_dir=out / ".chunks",
+    overrides = {} if args.duration is None else {"duration": float(args.duration)}
+    print(memory_note(len(TABLE3) + 1, args.seeds, table3_config("nominal", **overrides).steps, dtype=args.dtype,
+                      chunk=args.chunk), flush=True)
+    res = run_table3(args.seeds, dtype=args.dtype, chunk=args.chunk, cache_dir=out / ".chunks", overrides=overrides,
                      progress=_progress("table 3 (14 configurations + independent nominal)"))
     paths = write_table3(res, out)
     if not args.no_figures:
@@ -187,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/table3")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--chunk", type=int, default=None, help="seeds per chunk (checkpointed in OUT/.chunks)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="run length, s, for every configuration (default: SimConfig's, 60 s after the lead-in)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--devices", type=int, default=0, help="shard seeds over N host devices")
     p.set_defaults(func=cmd_reproduce)

@@ -53,7 +53,7 @@ from .inverse import Commands, command_histories, design_inverse
 from .visual_cue import clip_variance, noise_key
 
 __all__ = ["Reductions", "RolloutResult", "shared_inputs", "rollout", "simulate", "commands_for", "N_SEGMENTS", "seed_keys",
-           "step_block", "delay_groups", "dft_basis", "seed_layout", "memory_estimate"]
+           "step_block", "delay_groups", "dft_basis", "seed_layout", "memory_estimate", "dft_store_dtype"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 _DFT_SIG = tuple(OUT_SIGNALS.index(s) for s in ("phi_c", "hdot_c", "u_m_roll", "u_m_heave"))
@@ -585,7 +585,7 @@ def _save_atomic(path, **arrays):
 
 def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
              chunk: int | None = None, omega=METRIC_OMEGA, progress=None, cache_dir=None,
-             commands: Commands | None = None) -> RolloutResult:
+             commands: Commands | None = None, dft_store: str | None = None) -> RolloutResult:
     """Simulate configurations (same model switches, dt, duration) for ``seeds``.
 
     ``seeds`` is one array used by every configuration (common random numbers) or a list
@@ -595,6 +595,11 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     hold).  ``progress(done, total)`` is called after each chunk.  With ``cache_dir``
     each finished chunk is written there atomically (write, then rename) and a rerun loads
     it instead of recomputing: an interrupted run loses at most the chunk in flight.
+
+    ``dft_store``: the complex type the per-seed DFTs ``C``, ``U`` are kept in once a chunk
+    is done ('complex128' or 'complex64'; default :func:`dft_store_dtype`: complex128 for
+    float64 runs unless they would exceed ``DFT_STORE_BUDGET_BYTES``, complex64 for float32
+    runs).  The rollout itself always accumulates them in ``dtype``.
     """
     configs = list(configs)
     c0 = configs[0]
@@ -626,6 +631,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     ndev = 1 if mesh is None else mesh.size
     chunk = chunk or auto_chunk(len(configs), n_seeds, c0.steps, records=records, dtype=dtype, n_omega=len(omega))
     chunk = -(-n_seeds // -(-n_seeds // chunk))  # balanced; every chunk padded to one shape (one compile)
+    store = dft_store_dtype(len(configs), n_seeds, dtype=dtype, n_omega=len(omega), dft_store=dft_store)
     tile, n_pad = seed_layout(chunk, ndev)
     parts = []
     t_run = 0.0
@@ -638,7 +644,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
 
         os.makedirs(cache_dir, exist_ok=True)
     n_cached = 0
-    out = {"n": (len(configs), n_seeds)}  # the DFTs, filled chunk by chunk (no concatenated copies)
+    out = {"n": (len(configs), n_seeds), "dtype": store}  # the DFTs, filled chunk by chunk (no concatenated copies)
     for i0 in range(0, n_seeds, chunk):
         path = None
         if cache_dir is not None:
@@ -686,14 +692,14 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         configs, seeds, np.asarray(omega), C, U, np.sqrt(cat("sse") / steps),
         cat("maxerr"), cat("peak"), cat("env"), cat("alive"), cat("diverge_step"), rec, models, cmds,
         {"build_s": t_build, "run_s": t_run, "compile_s": _compile_seconds() - c_compile, "chunks_cached": n_cached,
-         "chunk": int(chunk), "devices": int(ndev)},
+         "chunk": int(chunk), "devices": int(ndev), "dft_store": str(store)},
     )
 
 
 def _keep(red: Reductions, outs, out: dict, i0: int):
     """Copy a chunk's DFTs into the preallocated complex arrays of ``out``; return the rest."""
     if "C" not in out:
-        ct = np.result_type(red.dft_re.dtype, np.complex64)
+        ct = out.get("dtype") or np.result_type(red.dft_re.dtype, np.complex64)
         shape = out["n"] + (2, red.dft_re.shape[-1])
         out["C"], out["U"] = np.empty(shape, ct), np.empty(shape, ct)
     i1 = i0 + red.dft_re.shape[1]
@@ -704,23 +710,45 @@ def _keep(red: Reductions, outs, out: dict, i0: int):
 
 #: memory the chunking keeps a run's working set (device arrays and their host copies) under
 CHUNK_BUDGET_BYTES = 256 * 2**20
+#: [R] above this many bytes of per-seed DFTs at complex128, a float64 run keeps them as
+#: complex64 (relative rounding 6e-8, far below any metric's sampling error; measured in
+#: tests/test_performance.py), so that 8192 seeds x 15 configurations fit in 2 GB
+DFT_STORE_BUDGET_BYTES = 512 * 2**20
+
+
+def dft_store_dtype(n_cfg: int, n_seeds: int, *, dtype: str = "float64", n_omega: int = len(METRIC_OMEGA),
+                    dft_store: str | None = None) -> np.dtype:
+    """The complex type :func:`simulate` keeps the per-seed DFTs in (see its ``dft_store``)."""
+    if dft_store is not None:
+        if dft_store not in ("complex128", "complex64"):
+            raise ValueError(f"dft_store must be 'complex128' or 'complex64', got {dft_store!r}")
+        return np.dtype(dft_store)
+    if dtype == "float32":
+        return np.dtype(np.complex64)
+    big = n_cfg * n_seeds * 4 * n_omega * 16 > DFT_STORE_BUDGET_BYTES
+    return np.dtype(np.complex64 if big else np.complex128)
 
 
 def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None = None, records: bool = False,
-                    dtype: str = "float64", n_omega: int = len(METRIC_OMEGA), n_hold: int = 5) -> dict:
+                    dtype: str = "float64", n_omega: int = len(METRIC_OMEGA), n_hold: int = 5,
+                    dft_store: str | None = None) -> dict:
     """Bytes a :func:`simulate` run holds (issue 6): the results, which grow with seeds and
     configurations only (the DFTs dominate: 4 signals x n_omega complex per seed and
-    configuration), and a chunk's working set (its outputs on the device and their host
-    copies; records, when asked for, grow with steps).  The per-tile scan state is below
-    a few MB and not counted; nor is the interpreter with jax loaded (about 0.5 GB).
+    configuration, kept as :func:`dft_store_dtype`), and a chunk's working set (its
+    outputs on the device and their host copies; records, when asked for, grow with
+    steps).  The per-tile scan state is below a few MB and not counted; nor is the
+    interpreter with jax loaded (about 0.5 GB).
     """
     item = 4 if dtype == "float32" else 8
+    cdt = dft_store_dtype(n_cfg, n_seeds, dtype=dtype, n_omega=n_omega, dft_store=dft_store)
+    citem = cdt.itemsize
     per_seed_out = (2 * 4 * n_omega + 2 + 2 + 1 + N_SEGMENTS + 2) * item  # one configuration's reductions
     rec = steps * (len(OUT_SIGNALS) + n_hold) * item if records else 0
-    result = n_cfg * n_seeds * (2 * 4 * n_omega * item + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
+    result = n_cfg * n_seeds * (4 * n_omega * citem + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
     chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
     work = 2 * n_cfg * chunk * (per_seed_out + rec)
-    return {"result_bytes": int(result), "chunk_bytes": int(work), "total_bytes": int(result + work), "chunk": chunk}
+    return {"result_bytes": int(result), "chunk_bytes": int(work), "total_bytes": int(result + work), "chunk": chunk,
+            "dft_store": str(cdt)}
 
 
 def auto_chunk(n_cfg: int, n_seeds: int, steps: int, *, records: bool = False, dtype: str = "float64",
@@ -739,7 +767,7 @@ def memory_note(n_cfg: int, n_seeds: int, steps: int, *, dtype: str = "float64",
     m = memory_estimate(n_cfg, n_seeds, steps, chunk=chunk, records=records, dtype=dtype)
     mb = lambda b: f"{b / 2**20:.0f} MB"
     return (f"memory estimate: {mb(m['total_bytes'])} = results {mb(m['result_bytes'])} ({n_cfg} configurations x "
-            f"{n_seeds} seeds, {dtype}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds), "
+            f"{n_seeds} seeds, {dtype}, DFTs kept as {m['dft_store']}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds), "
             f"plus about 0.5 GB for Python and JAX")
 
 

@@ -14,7 +14,7 @@ import pytest
 from jaxfid import devices
 from jaxfid.configs import TABLE3, table3_config
 from jaxfid.discrete import build_discrete
-from jaxfid.rollout import auto_chunk, dft_basis, memory_estimate, memory_note, rollout, simulate
+from jaxfid.rollout import auto_chunk, dft_basis, dft_store_dtype, memory_estimate, memory_note, rollout, simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
@@ -148,6 +148,34 @@ def test_memory_estimate_and_chunking_for_8192_seeds():
     assert memory_estimate(n_cfg, 8192, 10 * steps, chunk=ch)["result_bytes"] == m["result_bytes"]
     note = memory_note(n_cfg, 8192, steps)
     assert "memory estimate" in note and "results" in note and f"chunks of {ch} seeds" in note
+
+
+def test_dft_store_complex64_keeps_the_metric():
+    """Large float64 runs keep the per-seed DFTs as complex64 (DFT_STORE_BUDGET_BYTES):
+    the stored values are the complex128 ones rounded (relative 2**-24 per component), and
+    both metric versions move by less than 1e-5 (reference: the same run stored as
+    complex128); the choice is automatic above the budget and explicit on request."""
+    from jaxfid.metric import ensemble_metric, per_record_metric
+
+    cfgs = [table3_config("nominal", duration=3.0), table3_config("1", duration=3.0)]
+    seeds = np.arange(12)
+    a = simulate(cfgs, seeds, dft_store="complex128")
+    b = simulate(cfgs, seeds, dft_store="complex64")
+    assert a.C.dtype == np.complex128 and b.C.dtype == np.complex64 and b.timing["dft_store"] == "complex64"
+    for x, y in ((a.C, b.C), (a.U, b.U)):
+        assert np.all(np.abs(y.real - x.real) <= 2.0**-24 * np.abs(x.real) + 1e-300)
+        assert np.all(np.abs(y.imag - x.imag) <= 2.0**-24 * np.abs(x.imag) + 1e-300)
+    om = a.omega
+    em = lambda r: ensemble_metric(r.C[1], r.U[1], r.alive[1], r.C[0], r.U[0], r.alive[0], om)["metric"]
+    pm = lambda r: per_record_metric(r.C[1], r.U[1], r.alive[1], r.C[0], r.U[0], r.alive[0], om)
+    assert abs(em(a) - em(b)) <= 1e-5 * em(a)
+    assert np.nanmax(np.abs(pm(a) - pm(b)) / pm(a)) <= 1e-5
+    assert dft_store_dtype(15, 1000) == np.complex128  # Table 3 at 1000 seeds: unchanged
+    assert dft_store_dtype(15, 8192) == np.complex64  # 1.5 GB at complex128: over the budget
+    assert dft_store_dtype(15, 8192, dft_store="complex128") == np.complex128
+    assert dft_store_dtype(1, 8, dtype="float32") == np.complex64
+    with pytest.raises(ValueError, match="dft_store"):
+        dft_store_dtype(1, 8, dft_store="complex32")
 
 
 def test_factored_dft_equals_direct():
