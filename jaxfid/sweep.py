@@ -864,21 +864,32 @@ class _Arrays:
 
 
 def _gather(study, plan, cdir, gi, bi) -> dict:
-    """Run index -> {field: array over all seeds} for one block (plus linear verdicts)."""
+    """One block's runs over all seeds: ``{"index": {run: row}, "linear": [...], field:
+    array (runs, seeds, ...)}``, filled chunk by chunk (one chunk in memory at a time, no
+    concatenated copies); the DFTs in :func:`jaxfid.rollout.dft_store_dtype` of the whole
+    study (complex64 for large ones: 8192 seeds x 16 runs fit in 2 GB)."""
+    from .rollout import dft_store_dtype
+
     chs = sorted((c for c in plan.chunks if c.group == gi and c.block == bi), key=lambda c: c.sblock)
-    parts = []
+    n_seeds = study.seeds.size
+    cdt = dft_store_dtype(len(plan.runs), n_seeds, dtype=study.dtype)
+    out = {}
     for c in chs:
         d = _load_chunk(cdir / c.fname, study)
         if d is None:
             raise ValueError(f"{cdir / c.fname}: chunk missing or unreadable; rerun the sweep")
-        parts.append(d)
-    runs = [int(j) for j in parts[0]["runs"]]
-    out = {}
-    for k, j in enumerate(runs):
-        rec = {f: np.concatenate([p[f][k] for p in parts], axis=0) for f in _CHUNK_FIELDS}
-        rec["linear"] = {"stable": bool(parts[0]["lin_stable"][k]), "spectral_radius": float(parts[0]["lin_rho"][k]),
-                         "growth_per_s": float(parts[0]["lin_growth"][k])}
-        out[j] = rec
+        if not out:
+            runs = [int(j) for j in d["runs"]]
+            out["index"] = {j: k for k, j in enumerate(runs)}
+            out["linear"] = [{"stable": bool(d["lin_stable"][k]), "spectral_radius": float(d["lin_rho"][k]),
+                              "growth_per_s": float(d["lin_growth"][k])} for k in range(len(runs))]
+            for f in _CHUNK_FIELDS:
+                a = d[f]
+                dt = cdt if f in ("C", "U") else a.dtype
+                out[f] = np.empty((a.shape[0], n_seeds) + a.shape[2:], dt)
+        for f in _CHUNK_FIELDS:
+            out[f][:, c.s0:c.s1] = d[f]
+        del d
     return out
 
 
@@ -906,14 +917,14 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
     cache = {}
 
     def get(j):
+        """(block arrays, row) of run ``j``; keeps the nominal blocks and the current one."""
         key = run_block[j]
         if key not in cache:
-            if len(cache) > 4:  # keep memory to a few blocks
-                for k in list(cache)[:-2]:
-                    if k not in nominal_blocks:
-                        del cache[k]
+            for k in [k for k in cache if k not in nominal_blocks]:
+                del cache[k]
             cache[key] = _gather(study, plan, cdir, *key)
-        return cache[key][j]
+        bd = cache[key]
+        return bd, bd["index"][j]
 
     nominal_blocks = {run_block[j] for pair in plan.point_nominal for j in pair}
     summaries = [None] * n_pts
@@ -926,10 +937,12 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
         todo.setdefault((run_block[plan.point_run[i]], plan.point_nominal[i]), []).append(i)
     for (_, (jn, jb)), pts in todo.items():
         js = [plan.point_run[i] for i in pts] + [jn, jb]
-        recs = [get(j) for j in js]
-        data = {f: np.stack([r[f] for r in recs]) for f in _CHUNK_FIELDS}
+        picks = [get(j) for j in js]
+        # the DFTs as views into the block arrays (summarize_configs indexes them by run)
+        data = {f: ([bd[f][k] for bd, k in picks] if f in ("C", "U") else np.stack([bd[f][k] for bd, k in picks]))
+                for f in _CHUNK_FIELDS}
         arr = _Arrays([plan.runs[j].cfg for j in js], om, data)
-        lin = [r["linear"] for r in recs]
+        lin = [bd["linear"][k] for bd, k in picks]
         res = summarize_configs(arr, range(len(pts)), len(pts), len(pts) + 1, study.band, linear=lin)
         for k, (i, (s, h)) in enumerate(zip(pts, res)):
             summaries[i] = s
@@ -938,6 +951,7 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
             if per_rec is not None:
                 per_rec[i] = per_record_hqsf(data["C"][k], data["U"][k])
         hq_nom[pts] = ensemble_hqsf(data["C"][-2], data["U"][-2], weights=data["alive"][-2], axis=0)
+        del data, arr, picks
     names = study.names
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
