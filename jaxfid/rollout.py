@@ -267,7 +267,7 @@ def _block_map(lay: Layout, sys: DiscreteSystem, Lb: int) -> _Mats:
 
     def assemble(Q, Zs):
         lines = jnp.stack([z[:, n:n + nd] for z in Zs], axis=-1).reshape(Q.shape[0], nd * Lb)
-        outs = jnp.stack([z[:, n + nd + np.array(_OUT_ORDER)] for z in Zs], axis=-1).reshape(Q.shape[0], -1)
+        outs = jnp.stack([z[:, n + nd + np.array(_OUT_ORDER)] for z in Zs], axis=1).reshape(Q.shape[0], -1)
         return jnp.concatenate([Q, lines, outs], axis=1)
 
     return _Mats(assemble(Qx, Z), assemble(Qxe, Ze), tuple(split(Mh) for Mh in sys.Mh))
@@ -290,24 +290,39 @@ def _draw(keys, js, clip: float):
     return jnp.clip(z, -clip, clip).reshape((js.shape[0],) + keys.shape[:-1])
 
 
+def _rowmax(a):
+    """Max over the leading axis as a chain of elementwise maxima (one loop fusion; the
+    reduction op of XLA's CPU backend costs several times more at these sizes)."""
+    return functools.reduce(jnp.maximum, [a[i] for i in range(a.shape[0])])
+
+
+def _rowsum(a):
+    return functools.reduce(jnp.add, [a[i] for i in range(a.shape[0])])
+
+
 def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: float, clip: float,
                  records: bool, block: int, groups: tuple, sys: DiscreteSystem, noise, inp: SharedInputs):
     """Rollout of one configuration for a batch of B seeds.
 
     ``noise``: the seeds' keys (B, n_hold, 2), drawn from per DFT block, or their clipped
-    normals already drawn (P_padded, B, n_hold).
+    normals already drawn (P_padded, n_hold, B).
 
     Two nested scans: DFT blocks (about ``DFT_BLOCK_STEPS`` steps) over hold periods.  A
     hold period samples the cues once, at its first step, then advances its step blocks
-    of ``block`` steps, each one matrix product ``[x, win, hr] @ W`` (:class:`_Mats`):
+    of ``block`` steps, each one matrix product ``W.T @ [x; win; hr]`` (:class:`_Mats`):
     the delayed values a block reads from before itself come from the history buffer (one
     contiguous window per group of lines), its line inputs go back with one contiguous
-    update.  A period emits its weighted DFT signals and five numbers per seed (sum and
-    max of the squared tracking errors, envelope, max |state|); the DFT block then applies
-    the factored DFT, the divergence test of each of its periods and every summary at
-    once.  A seed found diverged in a period is excluded from that period on (as if it
-    were tested at each period's end) and its state is zeroed at the block's end.  Every
-    array is seeds-major.
+    update.  A period emits its weighted DFT signals and six numbers per seed (sum and
+    max of the squared tracking errors, envelope, max |state|), all from elementwise
+    operations; the DFT block then applies the factored DFT, the divergence test of each
+    of its periods and every summary at once.  A seed found diverged in a period is
+    excluded from that period on (as if it were tested at each period's end) and its
+    state is zeroed at the block's end.
+
+    Inside, every array is *feature-major* (seeds on the last, contiguous axis: (n, B)
+    states, (lines, steps, B) history), so that each elementwise operation runs over rows
+    of B contiguous values (vectorised) and the block product is ``(O, D) @ (D, B)``;
+    the results are returned seeds-major.
     """
     dtype = sys.M.dtype
     n, nwf, nrf, nh, N, no = lay.n, lay.n_wf, lay.n_rf, lay.n_hold, lay.period, lay.n_out
@@ -321,19 +336,20 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     Pp = nblk * Gp
     K = Gp * N  # steps per DFT block
     pre = jnp.issubdtype(noise.dtype, jnp.floating)
-    B = noise.shape[1] if pre else noise.shape[0]
+    B = noise.shape[2] if pre else noise.shape[0]
     L = max(lay.L_wf, lay.L_rf)  # history kept before a DFT block: >= every delay
     W1r, W2 = dft_basis(omega, dt, K)
     rk, nf = W2.shape
     om = jnp.asarray(omega, dtype)
-    W1r = jnp.asarray(W1r * dt, dtype).reshape(Gp, nsub, Lb, 2 * rk)
-    W2 = jnp.asarray(W2, dtype)
-    sqrt_dv = jnp.sqrt(sys.dvar / kappa).astype(dtype)
+    W1T = jnp.asarray(np.ascontiguousarray((W1r * dt).T), dtype)  # (2 r, K)
+    W2T = jnp.asarray(np.ascontiguousarray(W2.T), dtype)  # (nf, r)
+    sqrt_dv = jnp.sqrt(sys.dvar / kappa).astype(dtype)[:, None]
     mt = _block_map(lay, sys, Lb)
-    HL = tuple(jnp.concatenate(h[:4], axis=0) for h in mt.hold)  # [x, g, held, held r] -> level inputs
+    WT = mt.W.T  # (O, D)
+    HL = tuple(jnp.concatenate(h[:4], axis=0).T for h in mt.hold)  # level outputs <- [x; g; held; held r]
     steps = jnp.concatenate([sys.n_wf, sys.n_rf]).astype(jnp.int32)
     a_out = n + nd * Lb
-    a_err = a_out + (no - 2) * Lb
+    r_err = a_out + (np.arange(Lb)[:, None] * no + no - 2 + np.arange(2)[None, :]).reshape(-1)  # (step, signal)
 
     # per-period inputs, padded to whole DFT blocks (padded periods have mask 0 and change no summary)
     def padp(a, fill=None):
@@ -344,23 +360,24 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         return jnp.concatenate([a, tail], axis=0)
 
     ext = padp(inp.ext)  # (Pp, N, 3)
-    ydes = jnp.swapaxes(padp(inp.ydes).reshape(Pp, nsub, Lb, 2), -1, -2).reshape(Pp, nsub, 2 * Lb)
-    # the commands' part of each block; the tracking-error columns get -y_des, so the product gives y - y_des
-    e_blk = (ext.reshape(Pp, nsub, Lb * ext.shape[-1]) @ mt.We).at[:, :, a_err:].add(-ydes)  # (Pp, nsub, O)
-    e_hold = tuple(ext[:, 0] @ h[4] for h in mt.hold)  # (Pp, n_lev) per level
-    mask = padp(inp.mask, 0).reshape(Pp, nsub, 1, Lb)
+    ydes = padp(inp.ydes).reshape(Pp, nsub, Lb * 2)  # by (step, signal)
+    # the commands' part of each block; the tracking-error rows get -y_des, so the product gives y - y_des
+    e_blk = (ext.reshape(Pp, nsub, Lb * ext.shape[-1]) @ mt.We).at[:, :, r_err].add(-ydes)[..., None]  # (Pp, nsub, O, 1)
+    e_hold = tuple((ext[:, 0] @ h[4])[..., None] for h in mt.hold)  # (Pp, n_lev, 1) per level
+    mask = padp(inp.mask, 0).reshape(Pp, nsub, Lb, 1, 1)  # (period, block, step, 1, 1)
     jj = jnp.arange(Pp, dtype=jnp.int32)
     tb = padp(inp.t)[::Gp, 0]  # (nblk,) start of each DFT block
-    cs, sn = jnp.cos(om * tb[:, None]), jnp.sin(om * tb[:, None])  # (nblk, nf)
+    cs, sn = jnp.cos(om * tb[:, None])[..., None, None], jnp.sin(om * tb[:, None])[..., None, None]  # (nblk, nf, 1, 1)
     blk = lambda a: a.reshape((nblk, Gp) + a.shape[1:])
     seg1h = (jnp.arange(N_SEGMENTS)[None, :] == ((jj * N_SEGMENTS) // P)[:, None]).astype(dtype)  # (Pp, NSEG)
+    zero_step = (steps > 0).astype(dtype)[:, None]
 
     def window(hist, pos):
-        """(B, nd, Lb): each line's values from step k - n_c on (one slice per group)."""
+        """(nd, Lb, B): each line's values from step k - n_c on (one slice per group)."""
         s = (pos - steps).astype(jnp.int32)
         z = jnp.int32(0)
-        w = [jax.lax.dynamic_slice(hist, (z, jnp.int32(a), s[a]), (B, b - a, Lb)) for a, b in groups]
-        return jnp.concatenate(w, axis=1) if len(w) > 1 else w[0]
+        w = [jax.lax.dynamic_slice(hist, (jnp.int32(a), s[a], z), (b - a, Lb, B)) for a, b in groups]
+        return jnp.concatenate(w, axis=0) if len(w) > 1 else w[0]
 
     def period_body(c, xs):
         e_p, eh_p, m, r_new = xs
@@ -368,39 +385,44 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         pos = L + jnp.mod(k, K)  # buffer position of step k
         win = window(hist, pos)
         if nh:
-            g0 = win[:, :, 0] * (steps > 0)  # 0-step lines: folded into the hold maps
+            g0 = win[:, 0] * zero_step  # 0-step lines: folded into the hold maps
             for lev, H, he in zip(lay.hold_levels, HL, eh_p):
-                held = _set_cols(held, lev, jnp.concatenate([x, g0, held, held * r], axis=-1) @ H + he)
+                v = H @ jnp.concatenate([x, g0, held, held * r], axis=0) + he
+                lev = tuple(int(i) for i in lev)
+                if lev == tuple(range(lev[0], lev[0] + len(lev))):
+                    held = jax.lax.dynamic_update_slice_in_dim(held, v, lev[0], axis=0)
+                else:
+                    held = held.at[np.array(lev)].set(v)
             r = (sqrt_dv * r_new).astype(dtype)  # as drawn: float64 normals, scaled, then cast
-        hr = jnp.concatenate([held, held * r], axis=-1)
+        hr = jnp.concatenate([held, held * r], axis=0)
         parts = []
         for b in range(nsub):
             if b:
                 win = window(hist, pos + b * Lb)
-            z = jnp.concatenate([x, win.reshape(B, nd * Lb), hr], axis=-1) @ mt.W + e_p[b]
-            x = z[:, :n]
-            hist = jax.lax.dynamic_update_slice(hist, z[:, n:a_out].reshape(B, nd, Lb),
-                                                (jnp.int32(0), jnp.int32(0), (pos + b * Lb).astype(jnp.int32)))
-            parts.append(z[:, a_out:])
-        o = jnp.stack(parts, axis=1).reshape(B, nsub, no, Lb) * m  # (B, nsub, n_out, Lb), padded steps 0
-        err = o[:, :, no - 2:]
-        stats = jnp.concatenate([jnp.sum(err * err, axis=(1, 3)), jnp.max(jnp.abs(err), axis=(1, 3)),
-                                 jnp.max(jnp.abs(o[:, :, :no - 2]), axis=(1, 2, 3))[:, None],
-                                 jnp.max(jnp.abs(x), axis=-1)[:, None]], axis=-1)  # (B, 6)
-        rec = (o, held) if records else None
-        return _Carry(x, hist, held, r, k + N, red), (o[:, :, :4], stats, rec)
+            z = WT @ jnp.concatenate([x, win.reshape(nd * Lb, B), hr], axis=0) + e_p[b]
+            x = z[:n]
+            hist = jax.lax.dynamic_update_slice(hist, z[n:a_out].reshape(nd, Lb, B),
+                                                (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
+            parts.append(z[a_out:].reshape(Lb, no, B) * m[b])  # (step, signal, B); padded steps 0
+        # elementwise over the period's blocks and steps, then over signals
+        amax = _rowmax(jnp.abs(jnp.concatenate(parts, axis=0)))  # (n_out, B)
+        sq = _rowsum(jnp.concatenate([o[:, no - 2:] * o[:, no - 2:] for o in parts], axis=0))
+        emax = amax[no - 2:]  # (2, B)
+        stats = jnp.concatenate([sq, emax, _rowmax(amax)[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (6, B)
+        S = jnp.stack([o[:, :4] for o in parts])  # (nsub, Lb, 4, B)
+        rec = (jnp.stack(parts), held) if records else None
+        return _Carry(x, hist, held, r, k + N, red), (S, stats, rec)
 
     def block_body(c, xs):
         cb, sb, noise_b, pxs = xs
-        zb = noise_b if pre else _draw(noise, pxs[-1], clip)
+        zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
         c, (S, st, rec) = jax.lax.scan(period_body, c, pxs[:3] + (zb,))
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
         # the divergence test of each period, as if at its end: the first failing one kills the seed
-        sse_p, emax_p, sig_p, xabs_p = st[..., :2], st[..., 2:4], st[..., 4], st[..., 5]
-        sig_p = jnp.maximum(sig_p, jnp.max(emax_p, axis=-1))
+        sse_p, emax_p, sig_p, xabs_p = st[:, :2], st[:, 2:4], st[:, 4], st[:, 5]  # (Gp, 2, B), .., (Gp, B)
         bad = (~jnp.isfinite(xabs_p) | ~jnp.isfinite(sig_p) | (xabs_p > bound)) & real  # (Gp, B)
         before = jnp.cumsum(bad, axis=0) - bad == 0  # no failure in an earlier period
         ok = red.alive[None, :] & before & ~bad  # alive at this period's end
@@ -409,40 +431,42 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         first = jnp.argmax(bad, axis=0)
         okr = ok & real
         peak = jnp.maximum(red.peak, jnp.max(jnp.where(okr, xabs_p, 0.0), axis=0))
-        env = jnp.maximum(red.env, jnp.max(jnp.where(okr[..., None], sig_p[..., None] * seg1h[j][:, None, :], 0.0), axis=0))
-        sse = jnp.where(alive[:, None], red.sse + jnp.sum(jnp.where(real[..., None], sse_p, 0.0), axis=0), 0.0)
-        maxerr = jnp.where(alive[:, None], jnp.maximum(red.maxerr, jnp.max(jnp.where(real[..., None], emax_p, 0.0), axis=0)), 0.0)
+        env = jnp.maximum(red.env, jnp.max(jnp.where(okr[:, None], sig_p[:, None] * seg1h[j][:, :, None], 0.0), axis=0))
+        sse = jnp.where(alive, red.sse + jnp.sum(jnp.where(real[..., None], sse_p, 0.0), axis=0), 0.0)
+        maxerr = jnp.where(alive, jnp.maximum(red.maxerr, jnp.max(jnp.where(real[..., None], emax_p, 0.0), axis=0)), 0.0)
         dstep = jnp.where(newly, (k0 + (first + 1) * N).astype(jnp.int32), red.diverge_step)
-        # the factored DFT: S (Gp, B, nsub, 4, Lb) weighted signals -> the block's DFT at the nodes, then on the grid
-        y = jnp.einsum("pbqsj,pqjr->bsr", S, W1r)
-        zz = y.reshape(B, 4, 2, rk) @ W2  # (B, 4, 2, nf): [Re, Im]
-        zre, zim = zz[:, :, 0], zz[:, :, 1]
-        keep = alive[:, None, None]
-        red = Reductions(jnp.where(keep, red.dft_re + zre * cb + zim * sb, 0.0),
-                         jnp.where(keep, red.dft_im + zim * cb - zre * sb, 0.0), sse, maxerr, peak, env, alive, dstep)
+        # the factored DFT: S (Gp, nsub, Lb, 4, B) weighted signals -> the block's DFT at the nodes, then on the grid:
+        # two plain matrix products, (2 r, K) @ (K, 4 B) and (nf, r) @ (r, 4 B) per part
+        y = (W1T @ S.reshape(K, 4 * B)).reshape(2, rk, 4 * B)
+        zz = jnp.stack([W2T @ y[0], W2T @ y[1]]).reshape(2, nf, 4, B)  # [Re, Im] by (frequency, signal, seed)
+        zre, zim = zz[0], zz[1]
+        red = Reductions(jnp.where(alive, red.dft_re + zre * cb + zim * sb, 0.0),
+                         jnp.where(alive, red.dft_im + zim * cb - zre * sb, 0.0), sse, maxerr, peak, env, alive, dstep)
         # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
-        keep = (alive & ~jnp.any(bad | (~real & (st[..., 5] > bound)), axis=0))
-        hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep[:, None, None], c.hist[:, :, K:K + L], 0.0), 0, axis=2)
-        kx = keep[:, None]
-        c = _Carry(jnp.where(kx, c.x, 0.0), hist, jnp.where(kx, c.held, 0.0), c.r, c.k, red)
+        keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
+        hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
+        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red)
         return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
-    red0 = Reductions(z(B, 4, nf), z(B, 4, nf), z(B, 2), z(B, 2), z(B), z(B, N_SEGMENTS),
+    red0 = Reductions(z(nf, 4, B), z(nf, 4, B), z(2, B), z(2, B), z(B), z(N_SEGMENTS, B),
                       jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32))
-    c0 = _Carry(z(B, n), z(B, nd, L + K), z(B, nh), z(B, nh), jnp.zeros((), jnp.int32), red0)
+    c0 = _Carry(z(n, B), z(nd, L + K, B), z(nh, B), z(nh, B), jnp.zeros((), jnp.int32), red0)
     pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(jj))
-    nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)
+    nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
     cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))
+    red = cT.red
+    red = Reductions(jnp.transpose(red.dft_re, (2, 1, 0)), jnp.transpose(red.dft_im, (2, 1, 0)), red.sse.T, red.maxerr.T,
+                     red.peak, red.env.T, red.alive, red.diverge_step)
     outs = None
     if records:
-        o, h = rec  # (nblk, Gp, B, nsub, n_out, Lb), (nblk, Gp, B, n_hold)
-        o = jnp.transpose(o.reshape((Pp, B, nsub, no, Lb)), (0, 2, 4, 1, 3)).reshape(Pp * N, B, no)
+        o, h = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B)
+        o = jnp.swapaxes(o.reshape((Pp * N, no, B)), 1, 2)
         o = o[..., np.argsort(_OUT_ORDER)]
         o = o.at[..., np.array([_Y, _H])].add(padp(inp.ydes).reshape(Pp * N, 1, 2))  # y - y_des back to y, h
-        h = jnp.repeat(h.reshape((Pp, B, nh)), N, axis=0)
+        h = jnp.repeat(jnp.swapaxes(h.reshape((Pp, nh, B)), 1, 2), N, axis=0)
         outs = jnp.concatenate([o, h], axis=-1)[:P * N]  # (steps_padded, B, n_out + n_hold)
-    return cT.red, outs
+    return red, outs
 
 
 def _rollout_local(one, tile, clip, sys: DiscreteSystem, keys, sets, inp: SharedInputs):
@@ -466,7 +490,7 @@ def _rollout_local(one, tile, clip, sys: DiscreteSystem, keys, sets, inp: Shared
 
     def tile_item(t):
         kt = jax.lax.dynamic_slice_in_dim(keys, t * tile, tile, axis=1)  # (U, tile, n_hold, 2)
-        zt = jnp.moveaxis(_draw(kt, js, clip), 0, 1)  # (U, P_padded, tile, n_hold)
+        zt = jnp.moveaxis(_draw(jnp.swapaxes(kt, 1, 2), js, clip), 0, 1)  # (U, P_padded, n_hold, tile)
         return jax.lax.map(lambda c: one(jax.tree_util.tree_map(lambda a: a[c], sys), zt[sets[c]], inp),
                            jnp.arange(C))
 
