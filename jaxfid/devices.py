@@ -25,9 +25,9 @@ __all__ = ["set_host_devices", "backend_started", "seed_mesh", "n_devices", "put
            "default_tile", "SEED_AXIS", "CPU_TILE"]
 
 SEED_AXIS = "seeds"
-#: seeds per tile on a CPU: a tile's working set (state, step terms, delay history) stays
+#: seeds per tile on a CPU (measured fastest, benchmarks/README.md): a tile's working set (state, step terms, delay history) stays
 #: in the core's cache for the whole run; a GPU takes every seed of a device at once
-CPU_TILE = 128
+CPU_TILE = 64
 
 
 def backend_started() -> bool:

@@ -2,13 +2,18 @@
 
 Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchmarks/``):
 
-* **step blocks**: the linear part of ``block`` consecutive steps (4 at ts = 0.06 s) is
+* **step blocks**: the linear part of ``block`` consecutive steps (3 at ts = 0.06 s) is
   composed, per configuration and once per run, into one matrix (:class:`_Mats`): the
   state, the delayed values the block reads from before itself and the held cues map to
   the state at the block's end, every delay-line input and every read-out signal of its
-  steps.  A block is one matrix product ``[x, win] @ W``: a step costs 2 x 82 x 116 / 4
-  = 4756 flops against 4606 for the plain fused step ``[x, u] @ M`` of config 1, in one
-  GEMM large enough to run near the core's rate instead of four small ones;
+  steps.  A block is one matrix product ``W.T @ [x; win; hr]``: a step costs 2 x 72 x 95
+  / 3 = 4560 flops against 4606 for the plain fused step ``[x, u] @ M`` of config 1, in
+  one GEMM large enough to run near the core's rate instead of three small ones;
+* **feature-major**: inside the rollout seeds are the last, contiguous axis of every
+  array ((n, B) states, (lines, steps, B) history), so that the elementwise work around
+  the products (assembling a block's inputs, masks, the per-period maxima and sums,
+  written as chains of elementwise operations) runs over rows of B contiguous values;
+  measured 1.4x faster than seeds-major on this CPU (``benchmarks/README.md``);
 * **delay lines without copies**: line inputs are written, one contiguous update per
   block, into a history buffer that holds the DFT block's steps after the last ``L``
   steps before it (rebased once per DFT block, never a ring that wraps); a block reads
@@ -22,10 +27,10 @@ Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchma
   that share the seed;
 * **reductions inside the scan** (nothing grows with the number of steps): the
   single-frequency DFTs of c and u_m per axis on the metric grid (SPEC 8), factored
-  (:func:`dft_basis`) and applied once per DFT block of about 300 steps; tracking-error
+  (:func:`dft_basis`) and applied once per DFT block of about 600 steps; tracking-error
   moments, peak state, an envelope per segment, the divergence flag and step.  Full
   records are opt-in;
-* **cores and devices**: seeds run in tiles of ``tile`` (128 on a CPU) whose working set
+* **cores and devices**: seeds run in tiles of ``tile`` (64 on a CPU) whose working set
   stays in cache for the whole run, one (configuration, tile) after another; the seed
   axis is sharded over every device with ``jax.shard_map`` (:mod:`jaxfid.devices`).
 
@@ -136,16 +141,17 @@ def _gather_delay(buf, k, n, L):
 
 # -- blocked step (PERF.md) -----------------------------------------------------------
 #: most steps in one step block (one matrix product advances a block)
-MAX_STEP_BLOCK = 4
+MAX_STEP_BLOCK = 3
 #: target steps per DFT block (the factored single-frequency DFT, see ``dft_basis``)
-DFT_BLOCK_STEPS = 300
+DFT_BLOCK_STEPS = 600
 #: largest error of the factored DFT basis (its entries have modulus 1)
 DFT_TOL = 1e-14
 
 
 def step_block(period: int, max_block: int = MAX_STEP_BLOCK) -> int:
     """Steps per step block: the largest divisor of the hold ``period`` up to ``max_block``
-    (4 for ts = 0.06 s at 5 ms: a block map of 4 steps has the fewest flops per step)."""
+    (3 for ts = 0.06 s at 5 ms: measured fastest with 64-seed tiles, ``benchmarks/``;
+    2 x 72 x 95 / 3 = 4560 flops per step against 4606 for the plain fused step)."""
     return max(b for b in range(1, max(1, min(period, max_block)) + 1) if period % b == 0)
 
 
@@ -176,7 +182,7 @@ def dft_basis(omega, dt: float, K: int, tol: float = DFT_TOL):
     W2[c, f] the barycentric Lagrange weights of omega_f (real).  A block's DFT is thus its
     exact DFT at r node frequencies, interpolated in frequency (over a short block the DFT
     is a smooth function of frequency); r is the least even number that meets ``tol``
-    (30 for 300 steps at 5 ms and 0.1-10 rad/s, against 199 metric frequencies), so a step
+    (42 for 600 steps at 5 ms and 0.1-10 rad/s, against 199 metric frequencies), so a step
     costs 4 r instead of 4 n_omega flops per signal.  Returns ``W1r`` (K, 2 r), real, with
     ``x @ W1r = [Re, Im](x @ W1)``, and ``W2`` (r, n_omega).
     """
