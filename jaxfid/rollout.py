@@ -6,9 +6,11 @@ Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchma
   composed, per configuration and once per run, into one matrix (:class:`_Mats`): the
   state, the delayed values the block reads from before itself and the held cues map to
   the state at the block's end, every delay-line input and every read-out signal of its
-  steps.  A block is one matrix product ``W.T @ [x; win; hr]``: a step costs 2 x 72 x 95
-  / 3 = 4560 flops against 4606 for the plain fused step ``[x, u] @ M`` of config 1, in
-  one GEMM large enough to run near the core's rate instead of three small ones;
+  steps.  A block is one matrix product ``W_xw.T @ [x; win]`` plus the held cues' part
+  ``W_h.T @ hr``, which is the same for every block of a hold period and computed once
+  per period: a step costs 2 x 62 x 95 / 3 + 2 x 10 x 95 / 12 = 4085 flops against 4606
+  for the plain fused step ``[x, u] @ M`` of config 1, in one GEMM large enough to run
+  near the core's rate instead of three small ones;
 * **feature-major**: inside the rollout seeds are the last, contiguous axis of every
   array ((n, B) states, (lines, steps, B) history), so that the elementwise work around
   the products (assembling a block's inputs, masks, the per-period maxima and sums,
@@ -150,8 +152,7 @@ DFT_TOL = 1e-14
 
 def step_block(period: int, max_block: int = MAX_STEP_BLOCK) -> int:
     """Steps per step block: the largest divisor of the hold ``period`` up to ``max_block``
-    (3 for ts = 0.06 s at 5 ms: measured fastest with 64-seed tiles, ``benchmarks/``;
-    2 x 72 x 95 / 3 = 4560 flops per step against 4606 for the plain fused step)."""
+    (3 for ts = 0.06 s at 5 ms: measured fastest with 64-seed tiles, ``benchmarks/``)."""
     return max(b for b in range(1, max(1, min(period, max_block)) + 1) if period % b == 0)
 
 
@@ -315,7 +316,8 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
 
     Two nested scans: DFT blocks (about ``DFT_BLOCK_STEPS`` steps) over hold periods.  A
     hold period samples the cues once, at its first step, then advances its step blocks
-    of ``block`` steps, each one matrix product ``W.T @ [x; win; hr]`` (:class:`_Mats`):
+    of ``block`` steps, each one matrix product ``W.T @ [x; win]`` (:class:`_Mats`; the
+    held cues' part once per period):
     the delayed values a block reads from before itself come from the history buffer (one
     contiguous window per group of lines), its line inputs go back with one contiguous
     update.  A period emits its weighted DFT signals and six numbers per seed (sum and
@@ -351,7 +353,8 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     W2T = jnp.asarray(np.ascontiguousarray(W2.T), dtype)  # (nf, r)
     sqrt_dv = jnp.sqrt(sys.dvar / kappa).astype(dtype)[:, None]
     mt = _block_map(lay, sys, Lb)
-    WT = mt.W.T  # (O, D)
+    WT = mt.W[:n + nd * Lb].T  # (O, n + nd Lb): [x; win] -> block outputs
+    WhT = mt.W[n + nd * Lb:].T  # (O, 2 n_hold): the held cues' part, the same for every block of a period
     HL = tuple(jnp.concatenate(h[:4], axis=0).T for h in mt.hold)  # level outputs <- [x; g; held; held r]
     steps = jnp.concatenate([sys.n_wf, sys.n_rf]).astype(jnp.int32)
     a_out = n + nd * Lb
@@ -400,12 +403,13 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
                 else:
                     held = held.at[np.array(lev)].set(v)
             r = (sqrt_dv * r_new).astype(dtype)  # as drawn: float64 normals, scaled, then cast
-        hr = jnp.concatenate([held, held * r], axis=0)
+        # the held cues' part of every block of the period, once: (O, 2 n_hold) @ (2 n_hold, B)
+        c_hr = WhT @ jnp.concatenate([held, held * r], axis=0)
         parts = []
         for b in range(nsub):
             if b:
                 win = window(hist, pos + b * Lb)
-            z = WT @ jnp.concatenate([x, win.reshape(nd * Lb, B), hr], axis=0) + e_p[b]
+            z = WT @ jnp.concatenate([x, win.reshape(nd * Lb, B)], axis=0) + (e_p[b] + c_hr)
             x = z[:n]
             hist = jax.lax.dynamic_update_slice(hist, z[n:a_out].reshape(nd, Lb, B),
                                                 (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
