@@ -390,7 +390,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
 
     def period_body(c, xs):
         e_p, eh_p, m, r_new = xs
-        x, hist, held, r, k, red = c
+        x, hist, held, r, k = c  # the period scan carries no summaries (they change once per DFT block)
         pos = L + jnp.mod(k, K)  # buffer position of step k
         win = window(hist, pos)
         if nh:
@@ -421,13 +421,14 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         stats = jnp.concatenate([sq, emax, _rowmax(amax)[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (6, B)
         S = jnp.stack([o[:, :4] for o in parts])  # (nsub, Lb, 4, B)
         rec = (jnp.stack(parts), held) if records else None
-        return _Carry(x, hist, held, r, k + N, red), (S, stats, rec)
+        return (x, hist, held, r, k + N), (S, stats, rec)
 
     def block_body(c, xs):
         cb, sb, noise_b, pxs = xs
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
-        c, (S, st, rec) = jax.lax.scan(period_body, c, pxs[:3] + (zb,))
+        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:5]), pxs[:3] + (zb,))
+        c = _Carry(*cp, c.red)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
