@@ -81,8 +81,7 @@ def _set_cols(a, cols, v):
 class Reductions(NamedTuple):
     """Per seed (leading axes: [config,] seed)."""
 
-    dft_re: jnp.ndarray  # (B, 4, n_omega): phi_c, hdot_c, u_m_roll, u_m_heave
-    dft_im: jnp.ndarray
+    dft: jnp.ndarray  # (B, 4, n_omega, 2): [Re, Im] of the DFTs of phi_c, hdot_c, u_m_roll, u_m_heave
     sse: jnp.ndarray  # (B, 2) sum of squared tracking errors y - y_des, h - h_des
     maxerr: jnp.ndarray  # (B, 2)
     peak: jnp.ndarray  # (B,) max |state|
@@ -451,8 +450,8 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         y = (W1T @ S.reshape(K, 4 * B)).reshape(2, rk, 4 * B)
         zz = jnp.stack([W2T @ y[0], W2T @ y[1]]).reshape(2, nf, 4, B)  # [Re, Im] by (frequency, signal, seed)
         zre, zim = zz[0], zz[1]
-        red = Reductions(jnp.where(alive, red.dft_re + zre * cb + zim * sb, 0.0),
-                         jnp.where(alive, red.dft_im + zim * cb - zre * sb, 0.0), sse, maxerr, peak, env, alive, dstep)
+        dft = jnp.stack([red.dft[0] + zre * cb + zim * sb, red.dft[1] + zim * cb - zre * sb])
+        red = Reductions(jnp.where(alive, dft, 0.0), sse, maxerr, peak, env, alive, dstep)
         # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
@@ -460,14 +459,14 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
-    red0 = Reductions(z(nf, 4, B), z(nf, 4, B), z(2, B), z(2, B), z(B), z(N_SEGMENTS, B),
+    red0 = Reductions(z(2, nf, 4, B), z(2, B), z(2, B), z(B), z(N_SEGMENTS, B),
                       jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32))
     c0 = _Carry(z(n, B), z(nd, L + K, B), z(nh, B), z(nh, B), jnp.zeros((), jnp.int32), red0)
     pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(jj))
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
     cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))
     red = cT.red
-    red = Reductions(jnp.transpose(red.dft_re, (2, 1, 0)), jnp.transpose(red.dft_im, (2, 1, 0)), red.sse.T, red.maxerr.T,
+    red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,
                      red.peak, red.env.T, red.alive, red.diverge_step)
     outs = None
     if records:
@@ -602,7 +601,7 @@ def _chunk_key(configs, seeds_chunk, omega, dtype, records) -> str:
     from . import __version__
     from .configs import config_to_dict
 
-    blob = json.dumps({"v": __version__, "cfg": [config_to_dict(c) for c in configs], "seeds": seeds_chunk.tolist(),
+    blob = json.dumps({"v": __version__, "format": 2, "cfg": [config_to_dict(c) for c in configs], "seeds": seeds_chunk.tolist(),
                        "omega": [float(w) for w in omega], "dtype": dtype, "records": records}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -733,14 +732,15 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
 
 def _keep(red: Reductions, outs, out: dict, i0: int):
     """Copy a chunk's DFTs into the preallocated complex arrays of ``out``; return the rest."""
+    d = np.ascontiguousarray(red.dft)  # (C, B, 4, n_omega, 2): [Re, Im] adjacent, so a complex view costs nothing
+    dc = d.view(np.result_type(d.dtype, np.complex64))[..., 0]  # (C, B, 4, n_omega)
     if "C" not in out:
-        ct = out.get("dtype") or np.result_type(red.dft_re.dtype, np.complex64)
-        shape = out["n"] + (2, red.dft_re.shape[-1])
+        ct = out.get("dtype") or dc.dtype
+        shape = out["n"] + (2, dc.shape[-1])
         out["C"], out["U"] = np.empty(shape, ct), np.empty(shape, ct)
-    i1 = i0 + red.dft_re.shape[1]
-    out["C"][:, i0:i1].real, out["C"][:, i0:i1].imag = red.dft_re[:, :, :2], red.dft_im[:, :, :2]
-    out["U"][:, i0:i1].real, out["U"][:, i0:i1].imag = red.dft_re[:, :, 2:], red.dft_im[:, :, 2:]
-    return red._replace(dft_re=None, dft_im=None), outs
+    i1 = i0 + dc.shape[1]
+    out["C"][:, i0:i1], out["U"][:, i0:i1] = dc[:, :, :2], dc[:, :, 2:]
+    return red._replace(dft=None), outs
 
 
 #: memory the chunking keeps a run's working set (device arrays and their host copies) under

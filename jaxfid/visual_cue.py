@@ -28,7 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.stats
+import scipy.special
 
 __all__ = [
     "CLIP", "W_F", "clip_variance", "KAPPA", "noise_key", "hold_multipliers", "check_dvar",
@@ -43,8 +43,8 @@ BASE_SEED = 20010705  #: root of every noise key
 def clip_variance(c: float = CLIP) -> float:
     """kappa = E[clip(z, -c, c)^2] for z ~ N(0, 1) (closed form)."""
     c = float(c)
-    phi = scipy.stats.norm.pdf(c)
-    tail = scipy.stats.norm.sf(c)
+    phi = np.exp(-0.5 * c * c) / np.sqrt(2.0 * np.pi)  # standard normal density at c
+    tail = scipy.special.ndtr(-c)  # P(z > c) (scipy.special: scipy.stats costs ~0.4 s to import)
     return float((1.0 - 2.0 * tail) - 2.0 * c * phi + 2.0 * c * c * tail)
 
 
