@@ -296,14 +296,23 @@ def _draw(keys, js, clip: float):
     return jnp.clip(z, -clip, clip).reshape((js.shape[0],) + keys.shape[:-1])
 
 
+def _tree(op, a):
+    """``op``-reduction over the leading axis as a tree of elementwise ``op``s on halves
+    (log2 rows operations, fused by XLA into one loop; its reduction op on the CPU costs
+    several times more at these sizes)."""
+    while a.shape[0] > 1:
+        h = a.shape[0] // 2
+        b = op(a[:h], a[h:2 * h])
+        a = jnp.concatenate([b, a[2 * h:]], axis=0) if a.shape[0] % 2 else b
+    return a[0]
+
+
 def _rowmax(a):
-    """Max over the leading axis as a chain of elementwise maxima (one loop fusion; the
-    reduction op of XLA's CPU backend costs several times more at these sizes)."""
-    return functools.reduce(jnp.maximum, [a[i] for i in range(a.shape[0])])
+    return _tree(jnp.maximum, a)
 
 
 def _rowsum(a):
-    return functools.reduce(jnp.add, [a[i] for i in range(a.shape[0])])
+    return _tree(jnp.add, a)
 
 
 def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: float, clip: float,
