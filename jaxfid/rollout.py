@@ -553,16 +553,23 @@ def rollout(sys: DiscreteSystem, keys, inp: SharedInputs, sets=None, *, lay: Lay
 
 
 # -- high level -----------------------------------------------------------------------
+#: seeds per device and per tile are padded to a multiple of this (the seed axis is the
+#: vector axis inside the rollout: 63 seeds ran 11% slower than 64, benchmarks/README.md)
+SEED_ALIGN = 8
+
+
 def seed_layout(n_seeds: int, n_dev: int = 1, tile: int | None = -1):
     """``(tile, padded seed count)`` for ``n_seeds`` over ``n_dev`` devices: each device
     takes an equal share, split into equal tiles of at most ``tile`` seeds (default: the
-    backend's, :func:`jaxfid.devices.default_tile`)."""
+    backend's, :func:`jaxfid.devices.default_tile`), each share or tile a multiple of
+    ``SEED_ALIGN`` once it has that many seeds (padding seeds are copies, dropped after)."""
     tile = default_tile() if tile == -1 else tile
+    up = lambda k: -(-k // SEED_ALIGN) * SEED_ALIGN if k >= SEED_ALIGN else k
     per = -(-n_seeds // n_dev)
     if tile is None or per <= tile:
-        return None, per * n_dev
+        return None, up(per) * n_dev
     nt = -(-per // tile)
-    t = -(-per // nt)
+    t = up(-(-per // nt))
     return t, t * nt * n_dev
 
 

@@ -215,3 +215,23 @@ def test_plot_map_and_line_headless(tiny_run, tmp_path):
     _, rows = read_results(out)
     mc = mirror_comparison(rows)
     assert mc["pairs"] == 1
+
+
+def test_outputs_with_complex64_dfts_match(tiny_run, tmp_path, monkeypatch):
+    """Large studies gather their DFTs as complex64 (rollout.DFT_STORE_BUDGET_BYTES): the
+    same finished chunks summarised that way give every metric of the complex128 summary
+    to 1e-5 relative (reference: the uninterrupted complex128 run of the fixture)."""
+    import shutil
+
+    from jaxfid import rollout
+
+    study, ref_dir, _ = tiny_run
+    out = tmp_path / "out"
+    shutil.copytree(ref_dir, out)
+    monkeypatch.setattr(rollout, "DFT_STORE_BUDGET_BYTES", 0)
+    res = run_sweep(study, out)
+    assert res["chunks"] == (0, 6)  # nothing recomputed: only the outputs
+    a, b = np.load(ref_dir / "results.npz"), np.load(out / "results.npz")
+    for k in ("metric", "metric_mean", "metric_ci_low", "metric_ci_high", "hqsf"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, equal_nan=True, err_msg=k)
+    assert np.array_equal(a["stable"], b["stable"])
