@@ -644,7 +644,8 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     results are identical for any chunking because noise depends only on (seed, channel,
     hold).  ``progress(done, total)`` is called after each chunk.  With ``cache_dir``
     each finished chunk is written there atomically (write, then rename) and a rerun loads
-    it instead of recomputing: an interrupted run loses at most the chunk in flight.
+    it instead of recomputing: an interrupted run loses at most the two chunks in flight
+    (the one computing and the one whose results are being written meanwhile).
 
     ``dft_store``: the complex type the per-seed DFTs ``C``, ``U`` are kept in once a chunk
     is done ('complex128' or 'complex64'; default :func:`dft_store_dtype`: complex128 for
@@ -695,6 +696,22 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         os.makedirs(cache_dir, exist_ok=True)
     n_cached = 0
     out = {"n": (len(configs), n_seeds), "dtype": store}  # the DFTs, filled chunk by chunk (no concatenated copies)
+    pending = []  # the chunk in flight: its host work is done while the next one computes
+
+    def finish(i0, nc, path, red, outs):
+        nonlocal t_run
+        t1 = _time.perf_counter()
+        red = jax.tree_util.tree_map(lambda a: to_host(a)[:, :nc], red)
+        outs = None if outs is None else to_host(outs)[:, :, :nc]
+        t_run += _time.perf_counter() - t1
+        if path is not None:
+            extra = {"outs": outs} if records else {}
+            _save_atomic(path, **red._asdict(), **extra)
+        parts.append(_keep(red, outs, out, i0))
+        del red, outs
+        if progress:
+            progress(min(i0 + chunk, n_seeds), n_seeds)
+
     for i0 in range(0, n_seeds, chunk):
         path = None
         if cache_dir is not None:
@@ -702,6 +719,8 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
 
             path = os.path.join(str(cache_dir), f"chunk_{i0:07d}_{_chunk_key(configs, seeds[:, i0:i0 + chunk], omega, dtype, records)}.npz")
             if os.path.exists(path):
+                while pending:
+                    finish(*pending.pop())
                 z = np.load(path)
                 red = Reductions(*(z[f] for f in Reductions._fields))
                 outs = z["outs"] if records else None
@@ -717,17 +736,14 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         uniq, sets = np.unique(sc, axis=0, return_inverse=True)  # configurations sharing seeds share their noise
         keys = put_seeds(np.stack([np.asarray(seed_keys(s, lay.hold_channels)) for s in uniq]), mesh)
         t1 = _time.perf_counter()
-        red, outs = rollout(sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32), tile=tile, **kw)
-        red = jax.tree_util.tree_map(lambda a: to_host(a)[:, :nc], red)
-        outs = None if outs is None else to_host(outs)[:, :, :nc]
+        red, outs = rollout(sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32), tile=tile, **kw)  # dispatched
         t_run += _time.perf_counter() - t1
-        if path is not None:
-            extra = {"outs": outs} if records else {}
-            _save_atomic(path, **red._asdict(), **extra)
-        parts.append(_keep(red, outs, out, i0))
+        while pending:
+            finish(*pending.pop())
+        pending.append((i0, nc, path, red, outs))
         del red, outs
-        if progress:
-            progress(min(i0 + chunk, n_seeds), n_seeds)
+    while pending:
+        finish(*pending.pop())
     cat = lambda f: np.concatenate([getattr(p[0], f) for p in parts], axis=1)
     C, U = out["C"], out["U"]
     steps = cmds.time.size
@@ -759,8 +775,9 @@ def _keep(red: Reductions, outs, out: dict, i0: int):
     return red._replace(dft=None), outs
 
 
-#: memory the chunking keeps a run's working set (device arrays and their host copies) under
-CHUNK_BUDGET_BYTES = 256 * 2**20
+#: memory the chunking keeps a run's working set under: the outputs of the chunk computing,
+#: those of the chunk before it on the device and their host copy (three chunks' outputs)
+CHUNK_BUDGET_BYTES = 384 * 2**20
 #: [R] above this many bytes of per-seed DFTs at complex128, a float64 run keeps them as
 #: complex64 (relative rounding 6e-8, far below any metric's sampling error; measured in
 #: tests/test_performance.py), so that 8192 seeds x 15 configurations fit in 2 GB
@@ -785,9 +802,9 @@ def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None =
                     dft_store: str | None = None) -> dict:
     """Bytes a :func:`simulate` run holds (issue 6): the results, which grow with seeds and
     configurations only (the DFTs dominate: 4 signals x n_omega complex per seed and
-    configuration, kept as :func:`dft_store_dtype`), and a chunk's working set (its
-    outputs on the device and their host copies; records, when asked for, grow with
-    steps).  The per-tile scan state is below a few MB and not counted; nor is the
+    configuration, kept as :func:`dft_store_dtype`), and the chunks' working set (the
+    outputs of the chunk computing, of the one before it on the device and its host copy;
+    records, when asked for, grow with steps).  The per-tile scan state is below a few MB and not counted; nor is the
     interpreter with jax loaded (about 0.5 GB).
     """
     item = 4 if dtype == "float32" else 8
@@ -797,7 +814,7 @@ def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None =
     rec = steps * (len(OUT_SIGNALS) + n_hold) * item if records else 0
     result = n_cfg * n_seeds * (4 * n_omega * citem + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
     chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
-    work = 2 * n_cfg * chunk * (per_seed_out + rec)
+    work = 3 * n_cfg * chunk * (per_seed_out + rec)  # chunk i + 1 computing, chunk i on the device and on the host
     return {"result_bytes": int(result), "chunk_bytes": int(work), "total_bytes": int(result + work), "chunk": chunk,
             "dft_store": str(cdt)}
 

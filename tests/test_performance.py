@@ -14,7 +14,7 @@ import pytest
 from jaxfid import devices
 from jaxfid.configs import TABLE3, table3_config
 from jaxfid.discrete import build_discrete
-from jaxfid.rollout import auto_chunk, dft_basis, dft_store_dtype, memory_estimate, memory_note, rollout, simulate
+from jaxfid.rollout import CHUNK_BUDGET_BYTES, auto_chunk, dft_basis, dft_store_dtype, memory_estimate, memory_note, rollout, simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
@@ -143,7 +143,7 @@ def test_memory_estimate_and_chunking_for_8192_seeds():
     n_cfg = len(TABLE3) + 1
     ch = auto_chunk(n_cfg, 8192, steps)
     m = memory_estimate(n_cfg, 8192, steps, chunk=ch)
-    assert 64 <= ch < 8192 and m["chunk_bytes"] <= 256 * 2**20
+    assert 64 <= ch < 8192 and m["chunk_bytes"] <= CHUNK_BUDGET_BYTES
     assert m["total_bytes"] < 2 * 2**30
     assert memory_estimate(n_cfg, 8192, 10 * steps, chunk=ch)["result_bytes"] == m["result_bytes"]
     note = memory_note(n_cfg, 8192, steps)
