@@ -137,3 +137,21 @@ def test_reproduce_resumes_from_chunks(tmp_path):
     b = run_table3(4, overrides={"duration": 4.0}, cache_dir=tmp_path, chunk=2)
     assert b["timing"]["chunks_cached"] == 2
     assert [r["metric"] for r in a["rows"]] == [r["metric"] for r in b["rows"]]
+
+
+def test_reproduce_cli_duration_and_memory_note(tmp_path, capsys):
+    """`jaxfid reproduce --duration S` runs every configuration for S seconds (recorded in
+    table3.json), prints the memory estimate before it starts, and a bad duration is
+    refused naming the parameter."""
+    import json
+
+    from jaxfid.cli import main
+
+    out = tmp_path / "t3"
+    assert main(["reproduce", "--seeds", "4", "--duration", "2", "--no-figures", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.index("memory estimate") < text.index("wall time")
+    doc = json.loads((out / "table3.json").read_text())
+    assert {c["duration"] for c in doc["settings"]["configs"].values()} == {2.0}
+    assert main(["reproduce", "--seeds", "4", "--duration", "-1", "--out", str(tmp_path / "bad")]) != 0
+    assert "duration" in capsys.readouterr().err
