@@ -70,12 +70,12 @@ _ENV_SIG = tuple(i for i, s in enumerate(OUT_SIGNALS) if s not in ("y", "h"))
 _OUT_ORDER = _DFT_SIG + tuple(i for i in _ENV_SIG if i not in _DFT_SIG) + (_Y, _H)
 
 
-def _set_cols(a, cols, v):
-    """``a`` with columns ``cols`` (a static tuple) replaced by ``v``."""
-    cols = tuple(int(c) for c in cols)
-    if cols == tuple(range(cols[0], cols[0] + len(cols))):
-        return jax.lax.dynamic_update_slice_in_dim(a, v, cols[0], axis=1)
-    return a.at[:, np.array(cols)].set(v)
+def _set_rows(a, rows, v):
+    """``a`` with rows ``rows`` (a static tuple) replaced by ``v``."""
+    rows = tuple(int(c) for c in rows)
+    if rows == tuple(range(rows[0], rows[0] + len(rows))):
+        return jax.lax.dynamic_update_slice_in_dim(a, v, rows[0], axis=0)
+    return a.at[np.array(rows)].set(v)
 
 
 class Reductions(NamedTuple):
@@ -405,11 +405,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
             g0 = win[:, 0] * zero_step  # 0-step lines: folded into the hold maps
             for lev, H, he in zip(lay.hold_levels, HL, eh_p):
                 v = H @ jnp.concatenate([x, g0, held, held * r], axis=0) + he
-                lev = tuple(int(i) for i in lev)
-                if lev == tuple(range(lev[0], lev[0] + len(lev))):
-                    held = jax.lax.dynamic_update_slice_in_dim(held, v, lev[0], axis=0)
-                else:
-                    held = held.at[np.array(lev)].set(v)
+                held = _set_rows(held, lev, v)
             r = (sqrt_dv * r_new).astype(dtype)  # as drawn: float64 normals, scaled, then cast
         # the held cues' part of every block of the period, once: (O, 2 n_hold) @ (2 n_hold, B)
         c_hr = WhT @ jnp.concatenate([held, held * r], axis=0)

@@ -1,7 +1,6 @@
 """Empirical HQSF estimator, fidelity metric and the Table 3 job (SPEC 8; issue 4)."""
 
 import csv
-from pathlib import Path
 
 import numpy as np
 import pytest
