@@ -91,10 +91,12 @@ class Reductions(NamedTuple):
 
 
 class _Carry(NamedTuple):
-    x: jnp.ndarray  # (B, n) state
-    hist: jnp.ndarray  # (B, n_wf + n_rf, L + K) delay-line inputs: L steps before the DFT block, then its K steps
-    held: jnp.ndarray  # (B, n_hold)
-    r: jnp.ndarray  # (B, n_hold) noise multipliers of the current hold
+    """The scan state of :func:`_rollout_one` (feature-major: seeds on the last axis)."""
+
+    x: jnp.ndarray  # (n, B) state
+    hist: jnp.ndarray  # (n_wf + n_rf, L + K, B) delay-line inputs: L steps before the DFT block, then its K steps
+    held: jnp.ndarray  # (n_hold, B)
+    r: jnp.ndarray  # (n_hold, B) noise multipliers of the current hold
     k: jnp.ndarray  # step counter
     red: Reductions
 
@@ -219,8 +221,9 @@ class _Mats(NamedTuple):
     g the delayed values (write-first lines of 0 steps folded into X: their output is
     C_w x of the same step), hr = [held, held r], e the commands.  A block of ``Lb``
     steps composes these: ``[x, win, hr] @ W + e_blk @ We = [x_end, line inputs by
-    (line, step), outputs by (signal, step)]``, where ``win[c, j]`` is line c's input at
-    step k - n_c + j (used for j < n_c; later values come from inside the block).
+    (line, step), outputs by (step, signal)]``, where ``win[c, j]`` is line c's input at
+    step k - n_c + j (used for j < n_c; later values come from inside the block).  The
+    rollout applies ``W`` transposed, to feature-major columns of seeds.
     """
 
     W: jnp.ndarray
@@ -692,7 +695,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         os.makedirs(cache_dir, exist_ok=True)
     n_cached = 0
     out = {"n": (len(configs), n_seeds), "dtype": store}  # the DFTs, filled chunk by chunk (no concatenated copies)
-    pending = []  # the chunk in flight: its host work is done while the next one computes
+    pending = None  # the chunk in flight: its host work is done while the next one computes
 
     def finish(i0, nc, path, red, outs):
         nonlocal t_run
@@ -715,8 +718,9 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
 
             path = os.path.join(str(cache_dir), f"chunk_{i0:07d}_{_chunk_key(configs, seeds[:, i0:i0 + chunk], omega, dtype, records)}.npz")
             if os.path.exists(path):
-                while pending:
-                    finish(*pending.pop())
+                if pending:
+                    finish(*pending)
+                    pending = None
                 z = np.load(path)
                 red = Reductions(*(z[f] for f in Reductions._fields))
                 outs = z["outs"] if records else None
@@ -734,12 +738,12 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         t1 = _time.perf_counter()
         red, outs = rollout(sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32), tile=tile, **kw)  # dispatched
         t_run += _time.perf_counter() - t1
-        while pending:
-            finish(*pending.pop())
-        pending.append((i0, nc, path, red, outs))
+        if pending:
+            finish(*pending)
+        pending = (i0, nc, path, red, outs)
         del red, outs
-    while pending:
-        finish(*pending.pop())
+    if pending:
+        finish(*pending)
     cat = lambda f: np.concatenate([getattr(p[0], f) for p in parts], axis=1)
     C, U = out["C"], out["U"]
     steps = cmds.time.size
