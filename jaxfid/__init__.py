@@ -10,7 +10,11 @@ paper's blocks: :mod:`notation`, :mod:`vehicle`, :mod:`motion`, :mod:`pilot`,
 
 __version__ = "0.1.0"
 
-import jax as _jax
+from .devices import set_cpu_codegen as _set_cpu_codegen
+
+_set_cpu_codegen()  # before jax starts its backend: XLA reads XLA_FLAGS once (jaxfid.devices.CPU_XLA_FLAGS)
+
+import jax as _jax  # noqa: E402
 
 # float64 is the reference precision of jaxfid (SPEC 11); float32 is a per-run option.
 _jax.config.update("jax_enable_x64", True)

@@ -21,13 +21,24 @@ import warnings
 
 import numpy as np
 
-__all__ = ["set_host_devices", "backend_started", "seed_mesh", "n_devices", "put_seeds", "to_host",
-           "default_tile", "SEED_AXIS", "CPU_TILE"]
+__all__ = ["set_host_devices", "set_cpu_codegen", "backend_started", "seed_mesh", "n_devices", "put_seeds",
+           "to_host", "default_tile", "SEED_AXIS", "CPU_TILE", "CPU_XLA_FLAGS"]
 
 SEED_AXIS = "seeds"
 #: seeds per tile on a CPU (measured fastest, benchmarks/README.md): a tile's working set (state, step terms, delay history) stays
 #: in the core's cache for the whole run; a GPU takes every seed of a device at once
 CPU_TILE = 64
+#: XLA CPU flags jaxfid adds to ``XLA_FLAGS`` when it is imported before jax starts (an
+#: engine setting, ``docs/model.md``): XLA's LLVM loop emitters instead of its newer
+#: fusion emitters.  The rollout's many small elementwise fusions (a step block's inputs
+#: from the delay history, the per-period statistics) run faster so: 1024 seeds x 30 s
+#: 0.57-0.59 -> 0.45-0.53 s, compilation 3.5 -> 2.1 s, results bit-identical (jaxlib
+#: 0.10.2, ``benchmarks/README.md``).  Not set when ``XLA_FLAGS`` already names the flag
+#: (the user's choice wins), when ``JAXFID_XLA_FLAGS=0``, or for a jaxlib outside
+#: ``CPU_XLA_FLAGS_JAXLIB`` (an unknown flag aborts XLA at start-up).
+CPU_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+#: jaxlib versions [low, high) on which ``CPU_XLA_FLAGS`` were measured
+CPU_XLA_FLAGS_JAXLIB = ((0, 10), (0, 11))
 
 
 def backend_started() -> bool:
@@ -40,6 +51,31 @@ def backend_started() -> bool:
         return bool(xla_bridge.backends_are_initialized())
     except Exception:  # noqa: BLE001 - private API: assume the worst
         return True
+
+
+def _jaxlib_version() -> tuple:
+    try:
+        from importlib.metadata import version
+
+        return tuple(int(p) for p in version("jaxlib").split(".")[:2])
+    except Exception:  # noqa: BLE001 - no jaxlib metadata: apply nothing
+        return ()
+
+
+def set_cpu_codegen() -> list:
+    """Add :data:`CPU_XLA_FLAGS` to ``XLA_FLAGS`` if jax's backend has not started;
+    returns the flags added (none when it has started, the user opted out or already
+    chose, or the jaxlib is not one they were measured on)."""
+    if os.environ.get("JAXFID_XLA_FLAGS", "1").strip().lower() in ("0", "off", "false", "no") or backend_started():
+        return []
+    lo, hi = CPU_XLA_FLAGS_JAXLIB
+    if not lo <= _jaxlib_version() < hi:
+        return []
+    have = os.environ.get("XLA_FLAGS", "").split()
+    add = [f for f in CPU_XLA_FLAGS if not any(h.split("=")[0] == f.split("=")[0] for h in have)]
+    if add:
+        os.environ["XLA_FLAGS"] = " ".join(have + add)
+    return add
 
 
 def set_host_devices(n: int | None) -> bool:

@@ -39,7 +39,7 @@ from .pilot import PilotParams, nominal_pilot
 from dataclasses import replace
 
 __all__ = ["OUT_SIGNALS", "EXT_SIGNALS", "Layout", "DiscreteSystem", "DiscreteModel", "build_discrete",
-           "pilot_for", "stack_systems", "zoh"]
+           "pilot_for", "stack_systems", "step_structure", "zoh"]
 
 #: Signals the rollout reads every step (reductions and records).
 OUT_SIGNALS = ("phi_c", "hdot_c", "u_m_roll", "u_m_heave", "y", "h", "phi", "delta_A", "delta_C", "phi_e", "hdot_e")
@@ -60,6 +60,12 @@ class Layout:
     out_signals: tuple = OUT_SIGNALS
     L_wf: int = 1
     L_rf: int = 1
+    #: delay lines whose delayed values the step map reads (the others feed only the
+    #: holds); None: every line (:func:`step_structure`)
+    step_lines: tuple | None = None
+    #: ``((signal, write-first line), ...)``: output signals equal to a line's input
+    #: ``C_w x`` of the same step (:func:`step_structure`)
+    out_alias: tuple = ()
 
     @property
     def n_wf(self):
@@ -241,6 +247,44 @@ def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> Discrete
     )
 
 
+def step_structure(lay: Layout, systems) -> tuple:
+    """What the step maps of every system in ``systems`` (padded to one state count)
+    leave out, exactly (zeros and equalities of their matrices, checked on each one):
+
+    * ``step_lines``: the delay lines whose delayed values enter the step map ``M`` (the
+      others, such as the visual delays of the sampled cues y, ydot, h, feed only the hold
+      maps ``Mh``), so that a step block need not read the others' history;
+    * ``out_alias``: pairs (output signal, write-first line) whose output column of ``M``
+      is the line's input ``C_w x`` exactly (no other input), so that a step block need
+      not compute the signal twice (phi, y, h are the inputs of the visual delays).
+
+    Returns ``(step_lines, out_alias)``; the rollout uses them (``jaxfid.rollout``).
+    """
+    nwf, nrf = lay.n_wf, lay.n_rf
+    nd = nwf + nrf
+    s_wf, s_rf = lay.u_slices()[:2]
+    read = np.zeros(nd, bool)
+    alias = None
+    for sy in systems:
+        M = np.asarray(sy.M)
+        n = M.shape[1] - nd - lay.n_out
+        cols = np.r_[0:n, n + nwf:M.shape[1]]  # not the write-first line inputs (C_w x in a step block)
+        g = np.concatenate([M[n + s_wf.start:n + s_wf.stop], M[n + s_rf.start:n + s_rf.stop]], axis=0)
+        read |= np.any(g[:, cols] != 0, axis=1)
+        Cw = np.asarray(sy.Cw) if sy.Cw is not None else np.zeros((nwf, n))
+        here = set()
+        for si in range(lay.n_out):
+            col = M[:, n + nd + si]
+            if np.any(col[n:] != 0):
+                continue
+            for c in range(nwf):
+                if np.any(Cw[c] != 0) and np.array_equal(col[:n], Cw[c]):
+                    here.add((si, c))
+                    break
+        alias = here if alias is None else alias & here
+    return tuple(int(i) for i in np.nonzero(read)[0]), tuple(sorted(alias or ()))
+
+
 def stack_systems(models: list[DiscreteModel]):
     """Pad and stack several configurations of one layout for a vmapped rollout.
 
@@ -265,5 +309,6 @@ def stack_systems(models: list[DiscreteModel]):
         np.stack([s.n_wf for s in systems]), np.stack([s.n_rf for s in systems]),
         np.stack([s.dvar for s in systems]), np.stack([s.Cw for s in systems]),
     )
-    layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf)
+    step_lines, out_alias = step_structure(lay0, systems)
+    layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf, step_lines=step_lines, out_alias=out_alias)
     return layout, stacked

@@ -70,6 +70,21 @@ _ENV_SIG = tuple(i for i, s in enumerate(OUT_SIGNALS) if s not in ("y", "h"))
 _OUT_ORDER = _DFT_SIG + tuple(i for i in _ENV_SIG if i not in _DFT_SIG) + (_Y, _H)
 
 
+def signal_order(lay: Layout) -> tuple:
+    """``(kept, full, alias_lines)``: the output signals a step block computes (``kept``,
+    in ``_OUT_ORDER``), the order of the signals inside the rollout (``full``: kept, then
+    the aliased ones, read from the inputs of the lines ``alias_lines``, see
+    :func:`jaxfid.discrete.step_structure`).  The DFT signals stay computed (first), and
+    y, h stay the last two (the tracking errors)."""
+    al = {si: c for si, c in lay.out_alias if si not in _DFT_SIG}
+    if sum(s in al for s in (_Y, _H)) == 1:  # y, h: both aliased or neither, to stay last
+        al.pop(_Y, None)
+        al.pop(_H, None)
+    kept = tuple(si for si in _OUT_ORDER if si not in al)
+    aliased = tuple(si for si in _OUT_ORDER if si in al)
+    return kept, kept + aliased, tuple(al[si] for si in aliased)
+
+
 def _set_rows(a, rows, v):
     """``a`` with rows ``rows`` (a static tuple) replaced by ``v``."""
     rows = tuple(int(c) for c in rows)
@@ -231,7 +246,7 @@ class _Mats(NamedTuple):
     hold: tuple  # per level: (X, G, H, Mu, E) of the hold inputs
 
 
-def _block_map(lay: Layout, sys: DiscreteSystem, Lb: int) -> _Mats:
+def _block_map(lay: Layout, sys: DiscreteSystem, Lb: int, kept: tuple = _OUT_ORDER) -> _Mats:
     n, nwf, nh = lay.n, lay.n_wf, lay.n_hold
     nd = nwf + lay.n_rf
     s_wf, s_rf, s_held, s_mult, s_ext = lay.u_slices()
@@ -276,10 +291,28 @@ def _block_map(lay: Layout, sys: DiscreteSystem, Lb: int) -> _Mats:
 
     def assemble(Q, Zs):
         lines = jnp.stack([z[:, n:n + nd] for z in Zs], axis=-1).reshape(Q.shape[0], nd * Lb)
-        outs = jnp.stack([z[:, n + nd + np.array(_OUT_ORDER)] for z in Zs], axis=1).reshape(Q.shape[0], -1)
+        outs = jnp.stack([z[:, n + nd + np.array(kept)] for z in Zs], axis=1).reshape(Q.shape[0], -1)
         return jnp.concatenate([Q, lines, outs], axis=1)
 
     return _Mats(assemble(Qx, Z), assemble(Qxe, Ze), tuple(split(Mh) for Mh in sys.Mh))
+
+
+def _runs(groups: tuple, lines: tuple) -> tuple:
+    """The runs of consecutive ``lines`` inside each group of ``groups`` (``((a, b), ...)``)."""
+    inside = set(lines)
+    out = []
+    for a, b in groups:
+        i = a
+        while i < b:
+            if i in inside:
+                j = i
+                while j < b and j in inside:
+                    j += 1
+                out.append((i, j))
+                i = j
+            else:
+                i += 1
+    return tuple(out)
 
 
 def _dft_blocks(P: int, N: int):
@@ -363,13 +396,22 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     W1T = jnp.asarray(np.ascontiguousarray((W1r * dt).T), dtype)  # (2 r, K)
     W2T = jnp.asarray(np.ascontiguousarray(W2.T), dtype)  # (nf, r)
     sqrt_dv = jnp.sqrt(sys.dvar / kappa).astype(dtype)[:, None]
-    mt = _block_map(lay, sys, Lb)
-    WT = mt.W[:n + nd * Lb].T  # (O, n + nd Lb): [x; win] -> block outputs
+    # what a step block leaves out (jaxfid.discrete.step_structure): the history of the lines
+    # that feed only the holds, and the signals that are line inputs (phi, y, h)
+    kept, full, al_lines = signal_order(lay)
+    assert full[:4] == _DFT_SIG and full[-2:] == (_Y, _H), full
+    nk, na = len(kept), len(al_lines)
+    sl = tuple(range(nd)) if lay.step_lines is None else tuple(int(c) for c in lay.step_lines)
+    sgroups = _runs(groups, sl)
+    mt = _block_map(lay, sys, Lb, kept)
+    rows_in = np.concatenate([np.arange(n), (n + np.array(sl, int)[:, None] * Lb + np.arange(Lb)[None, :]).reshape(-1)])
+    WT = mt.W[rows_in].T  # (O, n + n_sl Lb): [x; win of the step-read lines] -> block outputs
     WhT = mt.W[n + nd * Lb:].T  # (O, 2 n_hold): the held cues' part, the same for every block of a period
     HL = tuple(jnp.concatenate(h[:4], axis=0).T for h in mt.hold)  # level outputs <- [x; g; held; held r]
     steps = jnp.concatenate([sys.n_wf, sys.n_rf]).astype(jnp.int32)
     a_out = n + nd * Lb
-    r_err = a_out + (np.arange(Lb)[:, None] * no + no - 2 + np.arange(2)[None, :]).reshape(-1)  # (step, signal)
+    y_kept = _Y in kept
+    r_err = a_out + (np.arange(Lb)[:, None] * nk + nk - 2 + np.arange(2)[None, :]).reshape(-1)  # (step, signal)
 
     # per-period inputs, padded to whole DFT blocks (padded periods have mask 0 and change no summary)
     def padp(a, fill=None):
@@ -382,7 +424,14 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     ext = padp(inp.ext)  # (Pp, N, 3)
     ydes = padp(inp.ydes).reshape(Pp, nsub, Lb * 2)  # by (step, signal)
     # the commands' part of each block; the tracking-error rows get -y_des, so the product gives y - y_des
-    e_blk = (ext.reshape(Pp, nsub, Lb * ext.shape[-1]) @ mt.We).at[:, :, r_err].add(-ydes)[..., None]  # (Pp, nsub, O, 1)
+    e_blk = ext.reshape(Pp, nsub, Lb * ext.shape[-1]) @ mt.We
+    if y_kept:
+        e_blk = e_blk.at[:, :, r_err].add(-ydes)
+    e_blk = e_blk[..., None]  # (Pp, nsub, O, 1)
+    # the aliased signals' offsets: -y_des, -h_des for y, h read from the lines
+    e_al = jnp.zeros((Pp, nsub, Lb, na, 1), dtype)
+    if na and not y_kept:
+        e_al = e_al.at[:, :, :, na - 2:, 0].set(-ydes.reshape(Pp, nsub, Lb, 2))
     e_hold = tuple((ext[:, 0] @ h[4])[..., None] for h in mt.hold)  # (Pp, n_lev, 1) per level
     mask = padp(inp.mask, 0).reshape(Pp, nsub, Lb, 1, 1)  # (period, block, step, 1, 1)
     jj = jnp.arange(Pp, dtype=jnp.int32)
@@ -392,20 +441,23 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     seg1h = (jnp.arange(N_SEGMENTS)[None, :] == ((jj * N_SEGMENTS) // P)[:, None]).astype(dtype)  # (Pp, NSEG)
     zero_step = (steps > 0).astype(dtype)[:, None]
 
-    def window(hist, pos):
-        """(nd, Lb, B): each line's values from step k - n_c on (one slice per group)."""
+    def window(hist, pos, grp, length):
+        """(lines of ``grp``, length, B): each line's values from step k - n_c on (one slice per group)."""
         s = (pos - steps).astype(jnp.int32)
         z = jnp.int32(0)
-        w = [jax.lax.dynamic_slice(hist, (jnp.int32(a), s[a], z), (b - a, Lb, B)) for a, b in groups]
+        w = [jax.lax.dynamic_slice(hist, (jnp.int32(a), s[a], z), (b - a, length, B)) for a, b in grp]
+        if not w:
+            return jnp.zeros((0, length, B), dtype)
         return jnp.concatenate(w, axis=0) if len(w) > 1 else w[0]
 
     def period_body(c, xs):
-        e_p, eh_p, m, r_new = xs
+        e_p, eh_p, m, ea_p, r_new = xs
         x, hist, held, r, k = c  # the period scan carries no summaries (they change once per DFT block)
         pos = L + jnp.mod(k, K)  # buffer position of step k
-        win = window(hist, pos)
+        win = window(hist, pos, sgroups, Lb)
         if nh:
-            g0 = win[:, 0] * zero_step  # 0-step lines: folded into the hold maps
+            g = win if len(sl) == nd else window(hist, pos, groups, 1)  # every line, for the holds
+            g0 = g[:, 0] * zero_step  # 0-step lines: folded into the hold maps
             for lev, H, he in zip(lay.hold_levels, HL, eh_p):
                 v = H @ jnp.concatenate([x, g0, held, held * r], axis=0) + he
                 held = _set_rows(held, lev, v)
@@ -415,12 +467,16 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         parts = []
         for b in range(nsub):
             if b:
-                win = window(hist, pos + b * Lb)
-            z = WT @ jnp.concatenate([x, win.reshape(nd * Lb, B)], axis=0) + (e_p[b] + c_hr)
+                win = window(hist, pos + b * Lb, sgroups, Lb)
+            z = WT @ jnp.concatenate([x, win.reshape(len(sl) * Lb, B)], axis=0) + (e_p[b] + c_hr)
             x = z[:n]
-            hist = jax.lax.dynamic_update_slice(hist, z[n:a_out].reshape(nd, Lb, B),
-                                                (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
-            parts.append(z[a_out:].reshape(Lb, no, B) * m[b])  # (step, signal, B); padded steps 0
+            lines = z[n:a_out].reshape(nd, Lb, B)
+            hist = jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
+            o = z[a_out:].reshape(Lb, nk, B)
+            if na:  # the aliased signals: their lines' inputs of the same steps
+                al = jnp.concatenate([lines[c_:c_ + 1] for c_ in al_lines], axis=0)  # (na, Lb, B)
+                o = jnp.concatenate([o, jnp.swapaxes(al, 0, 1) + ea_p[b]], axis=1)
+            parts.append(o * m[b])  # (step, signal, B) in the order ``full``; padded steps 0
         # elementwise over the period's blocks and steps, then over signals
         amax = _rowmax(jnp.abs(jnp.concatenate(parts, axis=0)))  # (n_out, B)
         sq = _rowsum(jnp.concatenate([o[:, no - 2:] * o[:, no - 2:] for o in parts], axis=0))
@@ -434,7 +490,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         cb, sb, noise_b, pxs = xs
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
-        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:5]), pxs[:3] + (zb,))
+        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:5]), pxs[:4] + (zb,))
         c = _Carry(*cp, c.red)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
@@ -470,7 +526,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     red0 = Reductions(z(2, nf, 4, B), z(2, B), z(2, B), z(B), z(N_SEGMENTS, B),
                       jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32))
     c0 = _Carry(z(n, B), z(nd, L + K, B), z(nh, B), z(nh, B), jnp.zeros((), jnp.int32), red0)
-    pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(jj))
+    pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(e_al), blk(jj))
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
     cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))
     red = cT.red
@@ -480,7 +536,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     if records:
         o, h = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B)
         o = jnp.swapaxes(o.reshape((Pp * N, no, B)), 1, 2)
-        o = o[..., np.argsort(_OUT_ORDER)]
+        o = o[..., np.argsort(full)]
         o = o.at[..., np.array([_Y, _H])].add(padp(inp.ydes).reshape(Pp * N, 1, 2))  # y - y_des back to y, h
         h = jnp.repeat(jnp.swapaxes(h.reshape((Pp, nh, B)), 1, 2), N, axis=0)
         outs = jnp.concatenate([o, h], axis=-1)[:P * N]  # (steps_padded, B, n_out + n_hold)
