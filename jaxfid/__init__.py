@@ -16,5 +16,9 @@ _set_cpu_codegen()  # before jax starts its backend: XLA reads XLA_FLAGS once (j
 
 import jax as _jax  # noqa: E402
 
+from .devices import unrolled_threefry_on_cpu as _unrolled_threefry  # noqa: E402
+
+_unrolled_threefry()  # the noise's hash, 2x faster on a CPU (same bits: jaxfid.devices)
+
 # float64 is the reference precision of jaxfid (SPEC 11); float32 is a per-run option.
 _jax.config.update("jax_enable_x64", True)

@@ -22,7 +22,7 @@ import warnings
 import numpy as np
 
 __all__ = ["set_host_devices", "set_cpu_codegen", "backend_started", "seed_mesh", "n_devices", "put_seeds",
-           "to_host", "default_tile", "SEED_AXIS", "CPU_TILE", "CPU_XLA_FLAGS"]
+           "to_host", "default_tile", "unrolled_threefry_on_cpu", "SEED_AXIS", "CPU_TILE", "CPU_XLA_FLAGS"]
 
 SEED_AXIS = "seeds"
 #: seeds per tile on a CPU (measured fastest, benchmarks/README.md): a tile's working set (state, step terms, delay history) stays
@@ -76,6 +76,26 @@ def set_cpu_codegen() -> list:
     if add:
         os.environ["XLA_FLAGS"] = " ".join(have + add)
     return add
+
+
+def unrolled_threefry_on_cpu() -> bool:
+    """Lower jax's threefry2x32 hash on the CPU as jax lowers it on every other platform:
+    its 20 rounds unrolled, instead of a 5-trip XLA loop (jax's CPU default, for shorter
+    compilation).  The same hash, so the same bits and noise (checked against the
+    Random123 known-answer vectors and the rolled lowering, ``tests/test_performance.py``),
+    drawn about 2x faster: 6.0 -> 3.0 ms for a tile's 165 000 normals, about 6% of the
+    rollout benchmark.  Uses jax internals: when they are not where jax 0.10 has them, or
+    ``JAXFID_THREEFRY_UNROLLED=0``, nothing changes.  Returns whether it applies."""
+    if os.environ.get("JAXFID_THREEFRY_UNROLLED", "1").strip().lower() in ("0", "off", "false", "no"):
+        return False
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_lowering_rule, platform="cpu")
+        return True
+    except (ImportError, AttributeError):
+        return False
 
 
 def set_host_devices(n: int | None) -> bool:

@@ -451,9 +451,8 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         return jnp.concatenate(w, axis=0) if len(w) > 1 else w[0]
 
     def period_body(c, xs):
-        e_p, eh_p, m, ea_p, r_new = xs
-        x, hist, held, r, k = c  # the period scan carries no summaries (they change once per DFT block)
-        pos = L + jnp.mod(k, K)  # buffer position of step k
+        e_p, eh_p, m, ea_p, pos, r_new = xs  # pos: the buffer position of the period's first step
+        x, hist, held, r = c  # the period scan carries no summaries nor counters (once per DFT block)
         win = window(hist, pos, sgroups, Lb)
         if nh:
             g = win if len(sl) == nd else window(hist, pos, groups, 1)  # every line, for the holds
@@ -484,14 +483,14 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
         stats = jnp.concatenate([sq, emax, _rowmax(amax)[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (6, B)
         S = jnp.stack([o[:, :4] for o in parts])  # (nsub, Lb, 4, B)
         rec = (jnp.stack(parts), held) if records else None
-        return (x, hist, held, r, k + N), (S, stats, rec)
+        return (x, hist, held, r), (S, stats, rec)
 
     def block_body(c, xs):
         cb, sb, noise_b, pxs = xs
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
-        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:5]), pxs[:4] + (zb,))
-        c = _Carry(*cp, c.red)
+        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb))
+        c = _Carry(*cp, c.k + K, c.red)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
@@ -526,6 +525,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     red0 = Reductions(z(2, nf, 4, B), z(2, B), z(2, B), z(B), z(N_SEGMENTS, B),
                       jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32))
     c0 = _Carry(z(n, B), z(nd, L + K, B), z(nh, B), z(nh, B), jnp.zeros((), jnp.int32), red0)
+    pos_p = jnp.asarray(L + N * np.arange(Gp), jnp.int32)  # buffer position of each period of a DFT block
     pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(e_al), blk(jj))
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
     cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))

@@ -8,6 +8,8 @@ import subprocess
 import sys
 import textwrap
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -191,3 +193,77 @@ def test_factored_dft_equals_direct():
         assert np.max(np.abs(np.einsum("kr,rf->kf", W1, W2) - direct)) <= 1e-14
         if len(om) == len(METRIC_OMEGA) and K == 300:
             assert r <= 40  # a fifth of the direct DFT's work
+
+
+def test_unrolled_threefry_gives_the_same_bits():
+    """jaxfid lowers jax's threefry2x32 hash unrolled on the CPU (as jax does on other
+    platforms; ``jaxfid.devices.unrolled_threefry_on_cpu``, about 2x faster noise).
+    References: the Random123 known-answer vectors of threefry2x32-20 (Salmon et al. 2011,
+    the ones jax's own tests use), and the rolled CPU lowering, which must give the
+    rollout's noise bit for bit."""
+    from jax._src.interpreters import mlir
+    from jax._src.random import threefry2x32 as tf
+
+    from jaxfid.devices import unrolled_threefry_on_cpu
+    from jaxfid.rollout import _draw, seed_keys
+
+    assert unrolled_threefry_on_cpu()
+    kat = [((0, 0), (0, 0), (0x6B200159, 0x99BA4EFE)),
+           ((0xFFFFFFFF, 0xFFFFFFFF), (0xFFFFFFFF, 0xFFFFFFFF), (0x1CB996FC, 0xBB002BE7)),
+           ((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3), (0xC4923A9C, 0x483DF7A0))]
+    hash_ = jax.jit(lambda k, c: tf.threefry_2x32(k, c))
+    for key, count, want in kat:
+        got = hash_(np.array(key, np.uint32), np.array(count, np.uint32))
+        assert tuple(int(v) for v in got) == want, (key, [hex(int(v)) for v in got])
+    keys = jnp.swapaxes(seed_keys(np.arange(16), (0, 1, 2, 3, 4))[None], 1, 2)
+    js = jnp.arange(40, dtype=jnp.int32)
+    unrolled = np.asarray(jax.jit(lambda k: _draw(k, js, 3.0))(keys))
+    mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_cpu_lowering_rule, platform="cpu")  # jax's default
+    try:
+        rolled = np.asarray(jax.jit(lambda k: _draw(k, js, 3.0))(keys))
+    finally:
+        unrolled_threefry_on_cpu()
+    assert np.array_equal(unrolled, rolled)
+    assert np.all(np.abs(unrolled) <= 3.0) and 0.5 < unrolled.std() < 1.5
+
+
+CODEGEN_SCRIPT = textwrap.dedent("""
+    import os, sys
+    import numpy as np
+    import jaxfid
+    from jaxfid.configs import table3_config
+    from jaxfid.rollout import simulate
+    assert "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""), os.environ.get("XLA_FLAGS")
+    r = simulate([table3_config("1", duration=3.0)], np.arange(8))
+    np.savez(sys.argv[1], C=r.C, U=r.U, rms_err=r.rms_err, env=r.env, alive=r.alive)
+""")
+
+
+def test_cpu_codegen_flags_change_no_number(tmp_path, monkeypatch):
+    """jaxfid sets XLA CPU's loop emitters at import (``jaxfid.devices.CPU_XLA_FLAGS``, for
+    speed); XLA's default emitters (a fresh interpreter with ``JAXFID_XLA_FLAGS=0``) give
+    the same results bit for bit.  The user's own choice of the flag is kept."""
+    if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:
+        assert all(f in os.environ.get("XLA_FLAGS", "").split() for f in devices.CPU_XLA_FLAGS)
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env["JAXFID_XLA_FLAGS"] = "0"
+    out = tmp_path / "default_emitters.npz"
+    p = subprocess.run([sys.executable, "-c", CODEGEN_SCRIPT, str(out)], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    ref = np.load(out)
+    r = simulate([table3_config("1", duration=3.0)], np.arange(8))
+    for f in ref.files:
+        assert np.array_equal(np.asarray(getattr(r, f)), ref[f]), f
+    # the user's own flag wins; the opt-out adds nothing (as if jax had not started yet)
+    monkeypatch.setattr(devices, "backend_started", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert devices.set_cpu_codegen() == [] and os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    monkeypatch.setenv("JAXFID_XLA_FLAGS", "0")
+    assert devices.set_cpu_codegen() == []
+    monkeypatch.setenv("JAXFID_XLA_FLAGS", "1")
+    if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:
+        assert devices.set_cpu_codegen() == list(devices.CPU_XLA_FLAGS)
+        assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", *devices.CPU_XLA_FLAGS]

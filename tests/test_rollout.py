@@ -198,3 +198,42 @@ def test_one_compile_serves_every_configuration_of_a_shape():
     simulate([table3_config("8", duration=1.0)], [0, 1])
     simulate([table3_config("12", duration=1.0, dvar=(0.2,) * 5)], [0, 1])
     assert rollout._cache_size() == n0
+
+
+def test_step_structure_is_exact(monkeypatch):
+    """A step block skips the history of the lines that feed only the holds and reads
+    phi, y, h from the visual delays' inputs (``jaxfid.discrete.step_structure``).  Both
+    are exact: the skipped lines' rows of every block map are zero (configurations 1,
+    13: different motion systems), the aliased outputs' columns equal their lines'
+    columns, and a rollout without the structure (every line read, every signal
+    computed; noise, holds, records on) gives the same numbers to rounding."""
+    import jaxfid.rollout as R
+    from jaxfid.discrete import stack_systems
+
+    for name in ("1", "13"):
+        lay, sys_ = stack_systems([build_discrete(table3_config(name))])
+        s1 = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), sys_)
+        nd, Lb = lay.n_wf + lay.n_rf, 3
+        W = np.asarray(R._block_map(lay, s1, Lb).W)
+        skipped = [c for c in range(nd) if c not in lay.step_lines]
+        assert skipped, name  # the sampled cues' visual delays (y, ydot, h)
+        for c in skipped:
+            assert np.all(W[lay.n + c * Lb:lay.n + (c + 1) * Lb] == 0), (name, c)
+        assert {OUT_SIGNALS[s] for s, _ in lay.out_alias} == {"phi", "y", "h"}
+        for s, c in lay.out_alias:
+            for j in range(Lb):
+                line = W[:, lay.n + c * Lb + j]
+                out = W[:, lay.n + nd * Lb + j * lay.n_out + R._OUT_ORDER.index(s)]
+                assert np.array_equal(line, out), (name, OUT_SIGNALS[s], j)
+    cfg = table3_config("1", duration=3.0)
+    seeds = np.arange(8)
+    got = simulate([cfg], seeds, records=True)
+    plain = stack_systems
+    monkeypatch.setattr(R, "stack_systems", lambda ms: (lambda l, s: (replace(l, step_lines=None, out_alias=()), s))(*plain(ms)))
+    ref = simulate([cfg], seeds, records=True)
+    for f in ("C", "U", "rms_err", "env", "peak"):
+        a, b = np.asarray(getattr(got, f)), np.asarray(getattr(ref, f))
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=f)
+    for s in OUT_SIGNALS:
+        np.testing.assert_allclose(got.records[s], ref.records[s], rtol=1e-12, atol=1e-12 * np.abs(ref.records[s]).max(),
+                                   err_msg=s)
