@@ -65,14 +65,22 @@ def _progress(label):
 
 
 def _set_devices(n):
-    """``--devices N``: N host devices on a CPU, before jax starts (see jaxfid.devices)."""
-    from .devices import set_host_devices
+    """``--devices N``: N host devices on a CPU, before jax starts (see jaxfid.devices);
+    by default one per core (quietly nothing when jax has started already, as inside a
+    Python session that called :func:`main`)."""
+    import os
 
+    from .devices import backend_started, set_host_devices
+
+    if n is None:
+        if backend_started():
+            return
+        n = os.cpu_count() or 1
     set_host_devices(n)
 
 
 def cmd_simulate(args) -> int:
-    _set_devices(getattr(args, "devices", 0))
+    _set_devices(getattr(args, "devices", None))
     from pathlib import Path
 
     import numpy as np
@@ -126,7 +134,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    _set_devices(getattr(args, "devices", 0))
+    _set_devices(getattr(args, "devices", None))
     from pathlib import Path
 
     from .figures import nominal_records, table3_figures
@@ -179,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cues", action="store_true", help="remove the visual cue models entirely")
     p.add_argument("--records", action="store_true", help="also write records.npz (full time histories)")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--devices", type=int, default=0, help="shard seeds over N host devices")
+    p.add_argument("--devices", type=int, default=None, help="shard seeds over N host devices (default: one per core)")
     p.set_defaults(func=cmd_simulate)
     from .table3 import DEFAULT_SEEDS
 
@@ -191,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None,
                    help="run length, s, for every configuration (default: SimConfig's, 60 s after the lead-in)")
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--devices", type=int, default=0, help="shard seeds over N host devices")
+    p.add_argument("--devices", type=int, default=None, help="shard seeds over N host devices (default: one per core)")
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("figures", help="regenerate every figure of the project")
     p.add_argument("--out", default="figures")
