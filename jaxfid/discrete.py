@@ -247,6 +247,13 @@ def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> Discrete
     )
 
 
+#: states of stacked systems are padded to a multiple of this, so that the large (26
+#: states) and small (25) motion systems share one executable; padded states are zero rows
+#: and columns of every block product, so a larger value costs time (8: 32 states, 7%
+#: slower rollout than 26, benchmarks/README.md); the state axis is not a vector axis
+STATE_ALIGN = 2
+
+
 def step_structure(lay: Layout, systems) -> tuple:
     """What the step maps of every system in ``systems`` (padded to one state count)
     leave out, exactly (zeros and equalities of their matrices, checked on each one):
@@ -297,9 +304,9 @@ def stack_systems(models: list[DiscreteModel]):
            (lay0.wf_names, lay0.rf_names, lay0.hold_channels, lay0.hold_levels, lay0.period):
             raise ValueError(f"stack_systems: configuration {md.cfg.name!r} has a different layout from {models[0].cfg.name!r}")
     # canonical sizes, so that configurations of one layout share one executable:
-    # states padded to a multiple of 8, ring buffers to a multiple of 32 steps
+    # states padded to a multiple of STATE_ALIGN, ring buffers to a multiple of 32 steps
     up = lambda v, k: int(-(-v // k) * k)
-    n = up(max(md.layout.n for md in models), 8)
+    n = up(max(md.layout.n for md in models), STATE_ALIGN)
     L_wf = up(max(md.layout.L_wf for md in models), 32)
     L_rf = up(max(md.layout.L_rf for md in models), 32)
     systems = [md.system(n) for md in models]

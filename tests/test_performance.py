@@ -61,7 +61,7 @@ def test_rollout_equals_numpy_reference(name, kw, small_tiles):
 
 
 def test_no_recompile_across_configurations_and_delays(small_tiles):
-    """Configurations of one shape (states padded to a multiple of 8: here 26 and 25
+    """Configurations of one shape (states padded to a multiple of 2: here 26 and 25
     states) share one executable whatever their matrices, delays (0 steps, shorter than a
     block, longer) or dvar: the jit cache does not grow (tiled path, 8 seeds in 2 tiles)."""
     seeds = np.arange(8)
