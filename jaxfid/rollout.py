@@ -8,9 +8,13 @@ Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchma
   the state at the block's end, every delay-line input and every read-out signal of its
   steps.  A block is one matrix product ``W_xw.T @ [x; win]`` plus the held cues' part
   ``W_h.T @ hr``, which is the same for every block of a hold period and computed once
-  per period: a step costs 2 x 62 x 95 / 3 + 2 x 10 x 95 / 12 = 4085 flops against 4606
-  for the plain fused step ``[x, u] @ M`` of config 1, in one GEMM large enough to run
-  near the core's rate instead of three small ones;
+  per period.  What the step maps leave out is left out of the product, exactly
+  (:func:`jaxfid.discrete.step_structure`): the history of the lines that feed only the
+  holds (the visual delays of the sampled cues y, ydot, h), and the signals phi, y, h,
+  which are the visual delays' inputs and are read from those rows.  For configuration 1
+  (26 states) a step costs 2 x 80 x 47 / 3 + 2 x 10 x 80 / 12 = 2640 flops against 4606
+  for the plain fused step ``[x, u] @ M``, in one GEMM large enough to run near the
+  core's rate instead of three small ones;
 * **feature-major**: inside the rollout seeds are the last, contiguous axis of every
   array ((n, B) states, (lines, steps, B) history), so that the elementwise work around
   the products (assembling a block's inputs, masks, the per-period maxima and sums,
@@ -236,9 +240,10 @@ class _Mats(NamedTuple):
     g the delayed values (write-first lines of 0 steps folded into X: their output is
     C_w x of the same step), hr = [held, held r], e the commands.  A block of ``Lb``
     steps composes these: ``[x, win, hr] @ W + e_blk @ We = [x_end, line inputs by
-    (line, step), outputs by (step, signal)]``, where ``win[c, j]`` is line c's input at
-    step k - n_c + j (used for j < n_c; later values come from inside the block).  The
-    rollout applies ``W`` transposed, to feature-major columns of seeds.
+    (line, step), outputs by (step, signal)]`` (the signals ``kept``, in that order),
+    where ``win[c, j]`` is line c's input at step k - n_c + j (used for j < n_c; later
+    values come from inside the block).  The rollout applies ``W`` transposed, to
+    feature-major columns of seeds, with the rows of the lines it does not read dropped.
     """
 
     W: jnp.ndarray
