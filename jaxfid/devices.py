@@ -3,7 +3,8 @@
 On a CPU, XLA runs this engine's scan on about one core per device, so a 2-core machine
 needs two *host devices*; ``--xla_force_host_platform_device_count=N`` must be in
 ``XLA_FLAGS`` before jax starts its backend (importing jax does not start it, the first
-computation does): :func:`set_host_devices` does that for ``--devices N``.  On a GPU, or
+computation does): :func:`set_host_devices` does that for ``--devices N`` (``jaxfid
+simulate`` and ``reproduce`` default to one per core).  On a GPU, or
 across hosts after ``jax.distributed.initialize()``, the same code shards the seeds over
 whatever ``jax.devices()`` lists.
 
