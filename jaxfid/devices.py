@@ -30,13 +30,13 @@ SEED_AXIS = "seeds"
 #: in the core's cache for the whole run; a GPU takes every seed of a device at once
 CPU_TILE = 64
 #: XLA CPU flags jaxfid adds to ``XLA_FLAGS`` when it is imported before jax starts (an
-#: engine setting that changes no number; README, ``benchmarks/README.md``): XLA's LLVM loop emitters instead of its newer
-#: fusion emitters.  The rollout's many small elementwise fusions (a step block's inputs
-#: from the delay history, the per-period statistics) run faster so: 1024 seeds x 30 s
-#: 0.57-0.59 -> 0.45-0.53 s, compilation 3.5 -> 2.1 s, results bit-identical (jaxlib
-#: 0.10.2, ``benchmarks/README.md``).  Not set when ``XLA_FLAGS`` already names the flag
-#: (the user's choice wins), when ``JAXFID_XLA_FLAGS=0``, or for a jaxlib outside
-#: ``CPU_XLA_FLAGS_JAXLIB`` (an unknown flag aborts XLA at start-up).
+#: engine setting that changes no number; README, ``benchmarks/README.md``): XLA's LLVM
+#: loop emitters instead of its newer fusion emitters.  The rollout's many small
+#: elementwise fusions (a step block's inputs from the delay history, the per-period
+#: statistics) run faster so: 1024 seeds x 30 s 0.57-0.59 -> 0.45-0.53 s, compilation
+#: 3.5 -> 2.1 s, results bit-identical (jaxlib 0.10.2).  Not set when ``XLA_FLAGS``
+#: already names the flag (the user's choice wins), when ``JAXFID_XLA_FLAGS=0``, or for a
+#: jaxlib outside ``CPU_XLA_FLAGS_JAXLIB`` (an unknown flag aborts XLA at start-up).
 CPU_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 #: jaxlib versions [low, high) on which ``CPU_XLA_FLAGS`` were measured
 CPU_XLA_FLAGS_JAXLIB = ((0, 10), (0, 11))
