@@ -481,11 +481,13 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
                 al = jnp.concatenate([lines[c_:c_ + 1] for c_ in al_lines], axis=0)  # (na, Lb, B)
                 o = jnp.concatenate([o, jnp.swapaxes(al, 0, 1) + ea_p[b]], axis=1)
             parts.append(o * m[b])  # (step, signal, B) in the order ``full``; padded steps 0
-        # elementwise over the period's blocks and steps, then over signals
-        amax = _rowmax(jnp.abs(jnp.concatenate(parts, axis=0)))  # (n_out, B)
+        # elementwise: |signals| maximised over the period's blocks first (one pass over their
+        # products), then over steps and signals; the squared errors summed over blocks and steps
+        ab = functools.reduce(jnp.maximum, [jnp.abs(o) for o in parts])  # (Lb, n_out, B)
+        emax = _rowmax(ab[:, no - 2:])  # (2, B): |y - y_des|, |h - h_des|
         sq = _rowsum(jnp.concatenate([o[:, no - 2:] * o[:, no - 2:] for o in parts], axis=0))
-        emax = amax[no - 2:]  # (2, B)
-        stats = jnp.concatenate([sq, emax, _rowmax(amax)[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (6, B)
+        sig = _rowmax(ab.reshape(Lb * no, B))  # (B,): the envelope
+        stats = jnp.concatenate([sq, emax, sig[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (6, B)
         S = jnp.stack([o[:, :4] for o in parts])  # (nsub, Lb, 4, B)
         rec = (jnp.stack(parts), held) if records else None
         return (x, hist, held, r), (S, stats, rec)
