@@ -1,17 +1,17 @@
-"""References for the rollout benchmark (issue 6), independent of ``jaxfid.rollout``'s scan.
+"""References for the rollout benchmark (issue 6), independent of ``jaxfid.kernel.rollout``'s scan.
 
 * :func:`numpy_rollout`: the same discrete closed loop in NumPy, batched over seeds with a
   Python loop over steps -- one fused product ``[x, u] @ M`` per step (the unpadded step
   matrix of :meth:`jaxfid.discrete.DiscreteModel.system`), ring buffers for the delay
   lines, the cue holds sampled in their build-time levels at each period's first step,
   the clipped noise multipliers drawn from the same keys
-  (:func:`jaxfid.visual_cue.noise_key`, :func:`jaxfid.visual_cue.hold_multipliers`), the
+  (:func:`jaxfid.model.visual_cue.noise_key`, :func:`jaxfid.model.visual_cue.hold_multipliers`), the
   divergence test at each period's end and the single-frequency DFTs accumulated per
   period.  It gives the JAX rollout's numbers (checked by the benchmark and by
   ``tests/test_performance.py``).
 * :func:`naive_dlsim`: the naive floor, one seed at a time through
   ``scipy.signal.dlsim`` on the *linear part alone* -- the noise-free loop with holds
-  frozen and delay lines as shift registers (:func:`jaxfid.stability.step_maps`).  It
+  frozen and delay lines as shift registers (:func:`jaxfid.estimate.stability.step_maps`).  It
   cannot close the nonlinear loop (holds, noise); it only prices the approach.
 """
 
@@ -20,8 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 from jaxfid.discrete import DiscreteModel
-from jaxfid.hqsf import METRIC_OMEGA
-from jaxfid.rollout import N_SEGMENTS, commands_for
+from jaxfid.estimate.hqsf import METRIC_OMEGA
+from jaxfid.kernel.rollout import N_SEGMENTS, commands_for
 
 __all__ = ["numpy_rollout", "noise_multipliers", "naive_dlsim", "useful_flops", "blas_threads"]
 
@@ -66,8 +66,8 @@ def noise_multipliers(md: DiscreteModel, seeds, n_holds: int) -> np.ndarray:
     """(n_holds, B, n_hold) multipliers r_j = sqrt(dvar/kappa) clip(z_j) from the seeds' keys."""
     import jax
 
-    from jaxfid.rollout import seed_keys
-    from jaxfid.visual_cue import clip_variance, hold_multipliers
+    from jaxfid.kernel.rollout import seed_keys
+    from jaxfid.model.visual_cue import clip_variance, hold_multipliers
 
     lay = md.layout
     if lay.n_hold == 0:
@@ -83,7 +83,7 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
     """The closed loop of ``md`` for ``seeds`` in NumPy (see the module docstring).
 
     Returns ``C``, ``U`` (B, 2, n_omega) complex, ``rms_err``, ``max_err`` (B, 2), ``peak``,
-    ``env`` (B, N_SEGMENTS), ``alive``, ``diverge_step`` like :class:`jaxfid.rollout.RolloutResult`
+    ``env`` (B, N_SEGMENTS), ``alive``, ``diverge_step`` like :class:`jaxfid.kernel.rollout.RolloutResult`
     (one configuration).
     """
     cfg, lay = md.cfg, md.layout
@@ -195,7 +195,7 @@ def naive_dlsim(md: DiscreteModel, n_seeds: int, *, commands=None) -> dict:
 
     import scipy.signal
 
-    from jaxfid.stability import step_maps
+    from jaxfid.estimate.stability import step_maps
 
     cmds = commands if commands is not None else commands_for(md.cfg)
     F, G, H, J = step_maps(md, False)

@@ -4,7 +4,7 @@
     python benchmarks/rollout.py --quick    # CI smoke: a short run at 1024 seeds, float64
 
 Times compile and run separately (``block_until_ready``, medians of ``--repeats``) for the
-engine (``jaxfid.rollout.rollout``, the path ``simulate`` takes: seeds sharded over every
+engine (``jaxfid.kernel.rollout.rollout``, the path ``simulate`` takes: seeds sharded over every
 device, tiles), and in the same process
 
 * the machine's GEMM rate: a large ``numpy`` matrix product of the same dtype (both cores);
@@ -48,7 +48,7 @@ def parse():
 
 ARGS = parse()
 sys.path.insert(0, HERE)
-from jaxfid.devices import set_host_devices  # noqa: E402  (jax's backend has not started yet)
+from jaxfid.runtime import set_host_devices  # noqa: E402  (jax's backend has not started yet)
 
 set_host_devices(ARGS.devices if ARGS.devices is not None else (os.cpu_count() or 1))
 
@@ -57,13 +57,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxfid  # noqa: E402,F401
-from jaxfid.configs import table3_config  # noqa: E402
-from jaxfid.devices import put_seeds, seed_mesh  # noqa: E402
+from jaxfid.config import table3_config  # noqa: E402
+from jaxfid.runtime import put_seeds, seed_mesh  # noqa: E402
 from jaxfid.discrete import build_discrete, stack_systems  # noqa: E402
-from jaxfid.hqsf import METRIC_OMEGA  # noqa: E402
-from jaxfid.rollout import (commands_for, delay_groups, rollout, seed_keys, seed_layout, shared_inputs,  # noqa: E402
+from jaxfid.estimate.hqsf import METRIC_OMEGA  # noqa: E402
+from jaxfid.kernel.rollout import (commands_for, delay_groups, rollout, seed_keys, seed_layout, shared_inputs,  # noqa: E402
                             simulate, step_block)
-from jaxfid.visual_cue import clip_variance  # noqa: E402
+from jaxfid.model.visual_cue import clip_variance  # noqa: E402
 from reference import blas_threads, naive_dlsim, numpy_rollout, useful_flops  # noqa: E402
 
 

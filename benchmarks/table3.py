@@ -35,12 +35,12 @@ def parse():
 
 def main():
     a = parse()
-    from jaxfid.devices import set_host_devices
+    from jaxfid.runtime import set_host_devices
 
     set_host_devices(a.devices if a.devices is not None else (os.cpu_count() or 1))
     import jax
 
-    from jaxfid import rollout
+    from jaxfid.kernel import rollout
     from jaxfid.cli import main as cli
 
     load0 = os.getloadavg()[0]
@@ -48,7 +48,7 @@ def main():
     out = tempfile.mkdtemp(prefix="jaxfid_bench_t3_")
     t = time.perf_counter()
     if a.quick:
-        from jaxfid.table3 import run_table3, write_table3
+        from jaxfid.studies.table3 import run_table3, write_table3
 
         seeds = 16
         res = run_table3(seeds, dtype=a.dtype, overrides={"duration": 5.0}, cache_dir=os.path.join(out, ".chunks"))

@@ -5,7 +5,7 @@
 
 import argparse
 
-from jaxfid.remnant_figures import make_figures
+from jaxfid.plots.remnant_figures import make_figures
 
 
 def main(argv=None):

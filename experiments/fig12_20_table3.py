@@ -2,7 +2,7 @@
 
     python experiments/fig12_20_table3.py --seeds 128 --out figures
 
-Runs the Table 3 job (jaxfid.table3.run_table3) and the nominal records, then writes
+Runs the Table 3 job (jaxfid.studies.table3.run_table3) and the nominal records, then writes
 fig12..fig20 PNGs into --out (Agg backend, no display needed).
 """
 
@@ -11,8 +11,8 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from jaxfid.figures import nominal_records, table3_figures  # noqa: E402
-from jaxfid.table3 import DEFAULT_SEEDS, run_table3  # noqa: E402
+from jaxfid.plots.figures import nominal_records, table3_figures  # noqa: E402
+from jaxfid.studies.table3 import DEFAULT_SEEDS, run_table3  # noqa: E402
 
 
 def main():

@@ -14,10 +14,10 @@ import json
 
 import numpy as np
 
-from jaxfid.configs import table3_config
-from jaxfid.hqsf import ensemble_hqsf, per_record_hqsf
-from jaxfid.metric import axis_metric, fidelity_metric
-from jaxfid.rollout import simulate
+from jaxfid.config import table3_config
+from jaxfid.estimate.hqsf import ensemble_hqsf, per_record_hqsf
+from jaxfid.estimate.metric import axis_metric, fidelity_metric
+from jaxfid.kernel.rollout import simulate
 
 
 def main():

@@ -34,8 +34,8 @@ def format_loop_report(rep: dict) -> str:
 
 
 def cmd_loops(args) -> int:
-    from .loop import loop_report, solved_pilot
-    from .pilot import nominal_pilot
+    from .model.loop import loop_report, solved_pilot
+    from .model.pilot import nominal_pilot
 
     pilot = solved_pilot(nominal_pilot(args.heave_yfs))
     rep = loop_report(pilot, del_m=args.del_m, del_v=args.del_v)
@@ -64,31 +64,15 @@ def _progress(label):
     return cb
 
 
-def _set_devices(n):
-    """``--devices N``: N host devices on a CPU, before jax starts (see jaxfid.devices);
-    by default one per core (quietly nothing when jax has started already, as inside a
-    Python session that called :func:`main`)."""
-    import os
-
-    from .devices import backend_started, set_host_devices
-
-    if n is None:
-        if backend_started():
-            return
-        n = os.cpu_count() or 1
-    set_host_devices(n)
-
-
 def cmd_simulate(args) -> int:
-    _set_devices(getattr(args, "devices", None))
     from pathlib import Path
 
     import numpy as np
 
-    from .configs import config_to_dict, load_config
-    from .rollout import simulate
-    from .stability import combined_status, linear_verdict, simulated_verdict
-    from .table3 import versions
+    from .config import config_to_dict, load_config
+    from .studies.engine import simulate
+    from .estimate.stability import combined_status, linear_verdict, simulated_verdict
+    from .studies.table3 import versions
 
     cfg = load_config(args.config)
     from dataclasses import replace
@@ -134,16 +118,15 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    _set_devices(getattr(args, "devices", None))
     from pathlib import Path
 
-    from .figures import nominal_records, table3_figures
-    from .table3 import format_table3, run_table3, write_table3
+    from .plots.figures import nominal_records, table3_figures
+    from .studies.table3 import format_table3, run_table3, write_table3
 
     out = Path(args.out)
     print(f"jaxfid reproduce: Table 3, {args.seeds} seeds per configuration, {args.dtype}; writing to {out}", flush=True)
-    from .configs import TABLE3, table3_config
-    from .rollout import memory_note
+    from .config import TABLE3, table3_config
+    from .studies.engine import memory_note
 
     overrides = {} if args.duration is None else {"duration": float(args.duration)}
     print(memory_note(len(TABLE3) + 1, args.seeds, table3_config("nominal", **overrides).steps, dtype=args.dtype,
@@ -161,7 +144,7 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    from .figures import make_all
+    from .plots.figures import make_all
 
     paths = make_all(args.out, seeds=args.seeds, quick=args.quick, progress=_progress("figures"))
     for p in paths:
@@ -189,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--devices", type=int, default=None, help="shard seeds over N host devices (default: one per core)")
     p.set_defaults(func=cmd_simulate)
-    from .table3 import DEFAULT_SEEDS
+    from .studies.table3 import DEFAULT_SEEDS
 
     p = sub.add_parser("reproduce", help="Table 3 reproduction (the main job)")
     p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help=f"seeds per configuration (default {DEFAULT_SEEDS})")
@@ -206,9 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=32)
     p.add_argument("--quick", action="store_true", help="small seed counts (CI smoke test)")
     p.set_defaults(func=cmd_figures)
-    from .calibrate import register_cli as _register_calibrate
+    from .studies.calibrate import register_cli as _register_calibrate
     _register_calibrate(sub)
-    from .sweep import register_cli as _register_sweep
+    from .studies.sweep import register_cli as _register_sweep
     _register_sweep(sub)
     return ap
 
@@ -217,6 +200,10 @@ def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
+        from .runtime import configure, configured
+
+        if configured() is None:  # before jax starts: XLA flags and host devices (--devices, default one per core)
+            configure(devices=getattr(args, "devices", None))
         return int(args.func(args) or 0)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         print(f"jaxfid {args.cmd}: error: {exc}", file=sys.stderr)

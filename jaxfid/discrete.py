@@ -1,6 +1,6 @@
 """One discrete system per configuration: fused step matrix plus nonlinear elements (SPEC 11).
 
-The network of :func:`jaxfid.loop.build_network` is assembled into one LTI core whose
+The network of :func:`jaxfid.model.loop.build_network` is assembled into one LTI core whose
 inputs are the outputs of the nonlinear elements -- delay lines, sample-and-holds,
 noise multipliers -- plus the external commands, and whose outputs feed them.  The core
 is discretised exactly for inputs held over one step (ZOH, matrix exponential).
@@ -33,13 +33,15 @@ import control
 import numpy as np
 import scipy.linalg
 
-from .configs import CHANNELS, SimConfig, whole_steps
-from .loop import build_network, solved_pilot
-from .pilot import PilotParams, nominal_pilot
+from .config import CHANNELS, SimConfig, whole_steps
+from .model.loop import build_network, solved_pilot
+from .model.inverse import Commands, command_histories, design_inverse
+from .model.pilot import PilotParams, nominal_pilot
 from dataclasses import replace
 
 __all__ = ["OUT_SIGNALS", "EXT_SIGNALS", "Layout", "DiscreteSystem", "DiscreteModel", "build_discrete",
-           "pilot_for", "stack_systems", "step_structure", "zoh"]
+           "pilot_for", "stack_systems", "step_structure", "zoh", "commands_for", "Problem", "prepare",
+           "same_layout_fields"]
 
 #: Signals the rollout reads every step (reductions and records).
 OUT_SIGNALS = ("phi_c", "hdot_c", "u_m_roll", "u_m_heave", "y", "h", "phi", "delta_A", "delta_C", "phi_e", "hdot_e")
@@ -265,7 +267,7 @@ def step_structure(lay: Layout, systems) -> tuple:
       is the line's input ``C_w x`` exactly (no other input), so that a step block need
       not compute the signal twice (phi, y, h are the inputs of the visual delays).
 
-    Returns ``(step_lines, out_alias)``; the rollout uses them (``jaxfid.rollout``).
+    Returns ``(step_lines, out_alias)``; the rollout uses them (``jaxfid.kernel.rollout``).
     """
     nwf, nrf = lay.n_wf, lay.n_rf
     nd = nwf + nrf
@@ -319,3 +321,55 @@ def stack_systems(models: list[DiscreteModel]):
     step_lines, out_alias = step_structure(lay0, systems)
     layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf, step_lines=step_lines, out_alias=out_alias)
     return layout, stacked
+
+
+@functools.lru_cache(maxsize=8)
+def _design(heave_yfs, roll_cue_on, lateral_text_reading, tau0, pade_order, w_q, w_h):
+    return design_inverse(pilot_for(heave_yfs, roll_cue_on, lateral_text_reading, tau0), pade_order=pade_order, w_q=w_q,
+                          w_h=w_h)
+
+
+@functools.lru_cache(maxsize=8)
+def _commands(key: tuple, steps: int, dt: float, lead_in: float) -> Commands:
+    return command_histories(steps, dt, lead_in, design=_design(*key))
+
+
+def commands_for(cfg: SimConfig) -> Commands:
+    """The nominal commands (Eq. 11 through the inverse dynamics, SPEC 7) shared by every
+    configuration with ``cfg``'s model switches."""
+    key = (cfg.heave_yfs, cfg.roll_cue_on, cfg.lateral_text_reading, cfg.tau0, cfg.pade_order, cfg.w_q, cfg.w_h)
+    return _commands(key, cfg.steps, cfg.dt, cfg.lead_in)
+
+
+def same_layout_fields(cfg: SimConfig) -> tuple:
+    """What configurations run together must share (one stacked system, one set of
+    commands): model switches, dt, duration, ts, cues, clip, bound."""
+    return (cfg.model_key(), cfg.cues, cfg.ts, cfg.clip, cfg.bound)
+
+
+class Problem(NamedTuple):
+    """Everything the kernel needs for configurations run together, built once
+    (:func:`prepare`): plain numpy arrays, no jax."""
+
+    configs: tuple  # SimConfig per stacked configuration
+    models: tuple  # DiscreteModel per configuration
+    layout: Layout  # the stacked layout
+    system: DiscreteSystem  # stacked (leading configuration axis)
+    commands: Commands  # shared by every configuration
+
+
+def prepare(configs, *, commands: Commands | None = None) -> Problem:
+    """Discretise and stack ``configs`` (which must share :func:`same_layout_fields`) and
+    compute their shared commands (default :func:`commands_for` the first)."""
+    configs = tuple(configs)
+    c0 = configs[0]
+    for c in configs[1:]:
+        if same_layout_fields(c) != same_layout_fields(c0):
+            raise ValueError(f"configuration {c.name!r} differs from {c0.name!r} in model switches, dt, duration, ts, "
+                             f"cues, clip or bound; run them separately")
+    models = tuple(build_discrete(c) for c in configs)
+    lay, sys = stack_systems(list(models))
+    cmds = commands if commands is not None else commands_for(c0)
+    if cmds.time.size != c0.steps:
+        raise ValueError(f"commands have {cmds.time.size} steps, the configuration {c0.steps}")
+    return Problem(configs, models, lay, sys, cmds)

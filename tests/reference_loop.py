@@ -8,7 +8,7 @@ sections (see ``PADE_ORDER``), accurate to round-off on 0.1-10 rad/s.
 Nothing from :mod:`jaxfid` is imported: the only numbers taken from the library are the
 proprioceptive gains K_PF, passed in by the caller (they are what the tests check).
 
-Signal names follow :mod:`jaxfid.loop` so that the tests read alike, but no jaxfid
+Signal names follow :mod:`jaxfid.model.loop` so that the tests read alike, but no jaxfid
 code builds or connects anything here.
 
 Modes

@@ -1,4 +1,4 @@
-"""Tests of the dvar calibration and reference spectra (jaxfid.calibrate; SPEC 10).
+"""Tests of the dvar calibration and reference spectra (jaxfid.studies.calibrate; SPEC 10).
 
 Each test names its independent reference in its docstring.
 """

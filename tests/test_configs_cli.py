@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jaxfid.cli import main
-from jaxfid.configs import SimConfig, config_from_dict, load_config, table3_config, whole_steps
+from jaxfid.config import SimConfig, config_from_dict, load_config, table3_config, whole_steps
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "experiments" / "config_example.toml"
 

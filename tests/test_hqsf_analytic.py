@@ -9,8 +9,8 @@ Tolerance: 1e-8 relative on the metric grid 0.1-10 rad/s.
 import numpy as np
 import pytest
 
-from jaxfid.hqsf import METRIC_OMEGA, analytic_hqsf
-from jaxfid.loop import build_network, solved_pilot
+from jaxfid.estimate.hqsf import METRIC_OMEGA, analytic_hqsf
+from jaxfid.model.loop import build_network, solved_pilot
 from reference_loop import freqresp, reference_loop
 
 RTOL = 1e-8

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from jaxfid.configs import table3_config
+from jaxfid.config import table3_config
 from jaxfid.discrete import config_pilot
-from jaxfid.hqsf import analytic_hqsf, ensemble_hqsf, per_record_hqsf
-from jaxfid.loop import build_network
-from jaxfid.metric import axis_metric, bootstrap_ci, fidelity_metric
-from jaxfid.rollout import simulate
+from jaxfid.estimate.hqsf import analytic_hqsf, ensemble_hqsf, per_record_hqsf
+from jaxfid.model.loop import build_network
+from jaxfid.estimate.metric import axis_metric, bootstrap_ci, fidelity_metric
+from jaxfid.kernel.rollout import simulate
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_reproduce_twice_identical_csv(tmp_path):
     """`run_table3` twice with the same seeds (fresh output folders) writes byte-identical
     table3.csv files; the header is the issue's column list; unstable rows have empty
     metric cells and no NaN appears anywhere."""
-    from jaxfid.table3 import COLUMNS, run_table3, write_table3
+    from jaxfid.studies.table3 import COLUMNS, run_table3, write_table3
 
     outs = []
     for k in range(2):
@@ -130,7 +130,7 @@ def test_reproduce_twice_identical_csv(tmp_path):
 def test_reproduce_resumes_from_chunks(tmp_path):
     """A rerun in the same folder loads every finished chunk instead of recomputing and
     gives the same table."""
-    from jaxfid.table3 import run_table3
+    from jaxfid.studies.table3 import run_table3
 
     a = run_table3(4, overrides={"duration": 4.0}, cache_dir=tmp_path, chunk=2)
     b = run_table3(4, overrides={"duration": 4.0}, cache_dir=tmp_path, chunk=2)

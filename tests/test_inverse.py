@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from jaxfid.inverse import butterworth_q, command_filter, command_histories, design_inverse, y_des, ydes_rate
+from jaxfid.model.inverse import butterworth_q, command_filter, command_histories, design_inverse, y_des, ydes_rate
 
 OMEGA = np.logspace(-1, 1, 80)
 
@@ -134,9 +134,9 @@ def test_snell_commands_close_to_noncausal_exact_inversion():
     loop with exact delays (no Pade, no reflection) gives commands within 0.005 ft of
     Snell's, and both track to a few thousandths of a foot RMS in the discrete cues-off
     loop."""
-    from jaxfid.configs import table3_config
-    from jaxfid.inverse import noncausal_commands
-    from jaxfid.rollout import commands_for, simulate
+    from jaxfid.config import table3_config
+    from jaxfid.model.inverse import noncausal_commands
+    from jaxfid.kernel.rollout import commands_for, simulate
 
     cfg = table3_config("nominal", cues=False, duration=30.0)
     nc = noncausal_commands(cfg.steps, cfg.dt, cfg.lead_in)

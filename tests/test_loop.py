@@ -20,11 +20,11 @@ import pytest
 import scipy.optimize
 
 from jaxfid import cli
-from jaxfid.loop import (
+from jaxfid.model.loop import (
     INNER, OUTER, build_network, closed_loop_stable, loop_gain, solve_k_pf, solved_pilot,
 )
-from jaxfid.network import Delay, Network, static_block, tf_block
-from jaxfid.pilot import PilotParams, nominal_pilot
+from jaxfid.model.network import Delay, Network, static_block, tf_block
+from jaxfid.model.pilot import PilotParams, nominal_pilot
 from reference_loop import freqresp, reference_loop
 
 RTOL = 1e-8

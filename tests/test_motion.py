@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxfid.motion import AXES, AXIS_SIGNAL, MOTION_KINDS, motion_filter
+from jaxfid.model.motion import AXES, AXIS_SIGNAL, MOTION_KINDS, motion_filter
 
 Z = 0.707
 W = np.array([0.05, 0.3, 1.0, 2.0, 5.0, 20.0])

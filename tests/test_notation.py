@@ -4,7 +4,7 @@ import control
 import numpy as np
 import pytest
 
-from jaxfid.notation import NotationError, format_tf, parse, parse_factors, parse_rational
+from jaxfid.model.notation import NotationError, format_tf, parse, parse_factors, parse_rational
 
 Z = 0.707
 

@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfid import devices
-from jaxfid.configs import TABLE3, table3_config
+from jaxfid import runtime
+from jaxfid.config import TABLE3, table3_config
 from jaxfid.discrete import build_discrete
-from jaxfid.rollout import CHUNK_BUDGET_BYTES, auto_chunk, dft_basis, dft_store_dtype, memory_estimate, memory_note, rollout, simulate
+from jaxfid.kernel.rollout import CHUNK_BUDGET_BYTES, auto_chunk, dft_basis, dft_store_dtype, memory_estimate, memory_note, rollout, simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
@@ -76,13 +76,13 @@ def test_no_recompile_across_configurations_and_delays(small_tiles):
 SHARD_SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np
-    from jaxfid.devices import set_host_devices
+    from jaxfid.runtime import set_host_devices
     assert set_host_devices(2)
     import jax
-    import jaxfid.devices as D
-    import jaxfid.rollout as R
+    import jaxfid.runtime as D
+    import jaxfid.kernel.rollout as R
     D.CPU_TILE = 3  # equal tiles either way: 2 x 2 per device, or 4 on one
-    from jaxfid.configs import table3_config
+    from jaxfid.config import table3_config
     assert jax.device_count() == 2, jax.devices()
     cfgs = [table3_config("1", duration=3.0), table3_config("11", duration=3.0)]
     seeds = np.arange(12)
@@ -124,7 +124,7 @@ def test_sharded_equals_unsharded():
 def test_float32_table3_metrics_within_float64_intervals():
     """float32 (the throughput option) gives every configuration the status of float64,
     and its per-record metric lies in float64's 95% interval (16 seeds, 20 s runs)."""
-    from jaxfid.table3 import run_table3
+    from jaxfid.studies.table3 import run_table3
 
     kw = dict(overrides={"duration": 20.0})
     a = run_table3(16, dtype="float64", **kw)
@@ -157,7 +157,7 @@ def test_dft_store_complex64_keeps_the_metric():
     the stored values are the complex128 ones rounded (relative 2**-24 per component), and
     both metric versions move by less than 1e-5 (reference: the same run stored as
     complex128); the choice is automatic above the budget and explicit on request."""
-    from jaxfid.metric import ensemble_metric, per_record_metric
+    from jaxfid.estimate.metric import ensemble_metric, per_record_metric
 
     cfgs = [table3_config("nominal", duration=3.0), table3_config("1", duration=3.0)]
     seeds = np.arange(12)
@@ -183,7 +183,7 @@ def test_dft_store_complex64_keeps_the_metric():
 def test_factored_dft_equals_direct():
     """The factored DFT basis (exact DFT at Chebyshev node frequencies, interpolated in
     frequency) equals exp(-j w t) to 1e-14 on the metric grid and on an irregular grid."""
-    from jaxfid.hqsf import METRIC_OMEGA
+    from jaxfid.estimate.hqsf import METRIC_OMEGA
 
     for om, K in ((METRIC_OMEGA, 300), (METRIC_OMEGA, 36), (2 * np.pi * np.arange(3, 120, 7) / 100.0, 300)):
         W1r, W2 = dft_basis(om, 0.005, K)
@@ -197,15 +197,15 @@ def test_factored_dft_equals_direct():
 
 def test_unrolled_threefry_gives_the_same_bits():
     """jaxfid lowers jax's threefry2x32 hash unrolled on the CPU (as jax does on other
-    platforms; ``jaxfid.devices.unrolled_threefry_on_cpu``, about 2x faster noise).
+    platforms; ``jaxfid.runtime.unrolled_threefry_on_cpu``, about 2x faster noise).
     References: the Random123 known-answer vectors of threefry2x32-20 (Salmon et al. 2011,
     the ones jax's own tests use), and the rolled CPU lowering, which must give the
     rollout's noise bit for bit."""
     from jax._src.interpreters import mlir
     from jax._src.random import threefry2x32 as tf
 
-    from jaxfid.devices import unrolled_threefry_on_cpu
-    from jaxfid.rollout import _draw, seed_keys
+    from jaxfid.runtime import unrolled_threefry_on_cpu
+    from jaxfid.kernel.rollout import _draw, seed_keys
 
     assert unrolled_threefry_on_cpu()
     kat = [((0, 0), (0, 0), (0x6B200159, 0x99BA4EFE)),
@@ -231,8 +231,8 @@ CODEGEN_SCRIPT = textwrap.dedent("""
     import os, sys
     import numpy as np
     import jaxfid
-    from jaxfid.configs import table3_config
-    from jaxfid.rollout import simulate
+    from jaxfid.config import table3_config
+    from jaxfid.kernel.rollout import simulate
     assert "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""), os.environ.get("XLA_FLAGS")
     r = simulate([table3_config("1", duration=3.0)], np.arange(8))
     np.savez(sys.argv[1], C=r.C, U=r.U, rms_err=r.rms_err, env=r.env, alive=r.alive)
@@ -240,7 +240,7 @@ CODEGEN_SCRIPT = textwrap.dedent("""
 
 
 def test_cpu_codegen_flags_change_no_number(tmp_path, monkeypatch):
-    """jaxfid sets XLA CPU's loop emitters at import (``jaxfid.devices.CPU_XLA_FLAGS``, for
+    """jaxfid sets XLA CPU's loop emitters at import (``jaxfid.runtime.CPU_XLA_FLAGS``, for
     speed); XLA's default emitters (a fresh interpreter with ``JAXFID_XLA_FLAGS=0``) give
     the same results bit for bit.  The user's own choice of the flag is kept."""
     if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:

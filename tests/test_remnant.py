@@ -1,4 +1,4 @@
-"""Tests of the single-axis remnant study (jaxfid.remnant; SPEC 10, paper Figs. 4-7).
+"""Tests of the single-axis remnant study (jaxfid.studies.remnant; SPEC 10, paper Figs. 4-7).
 
 Each test names its independent reference in its docstring.
 """
@@ -228,7 +228,7 @@ def test_bad_task_input_names_parameter(kw, match):
 def test_figures_run_headless(tmp_path):
     """Figs. 4-7 are written headless (Agg) in quick mode (python-control's
     run-the-examples practice: the figure code runs in CI on a small seed count)."""
-    from jaxfid.remnant_figures import FIGURE_NAMES, make_figures
+    from jaxfid.plots.remnant_figures import FIGURE_NAMES, make_figures
 
     paths = make_figures(tmp_path, seeds=2, quick=True)
     assert [p.name for p in paths] == list(FIGURE_NAMES)

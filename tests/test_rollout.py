@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from jaxfid.configs import table3_config
+from jaxfid.config import table3_config
 from jaxfid.discrete import OUT_SIGNALS, build_discrete
-from jaxfid.rollout import _gather_delay, commands_for, simulate
-from jaxfid.stability import discrete_statespace, linear_verdict, simulated_verdict
-from jaxfid import visual_cue as vc
+from jaxfid.kernel.rollout import _gather_delay, commands_for, simulate
+from jaxfid.estimate.stability import discrete_statespace, linear_verdict, simulated_verdict
+from jaxfid.model import visual_cue as vc
 
 SHORT = dict(duration=12.0)
 
@@ -43,7 +43,7 @@ def test_convergence_first_order_in_dt():
     delays, control.forced_response of the continuous python-control system fed the same
     commands) at first order: error ratios ~2."""
     from jaxfid.discrete import config_pilot
-    from jaxfid.loop import build_network
+    from jaxfid.model.loop import build_network
 
     errs = []
     for dt in (0.01, 0.005, 0.0025):
@@ -133,7 +133,7 @@ def test_seed_identical_alone_batched_and_chunked():
     """Seed 7 gets bit-identical noise alone, inside a batch of 1000 seeds, and in any
     chunking (keys depend on (seed, channel, hold) only), so its results agree to rounding
     (1e-12 relative: the GEMM's summation order may depend on the batch size)."""
-    from jaxfid.rollout import seed_keys
+    from jaxfid.kernel.rollout import seed_keys
 
     k_alone = seed_keys([7], range(5))
     k_batch = seed_keys(np.arange(1000), range(5))[7:8]
@@ -181,7 +181,7 @@ def test_diverging_configuration_is_flagged_and_isolated():
 def test_table3_linear_verdicts_match_paper_pattern():
     """One-hold-period map of the noise-free loop (delays, holds): 9, 11, 13 unstable and
     every other Table 3 configuration stable -- the paper's pattern (Table 3)."""
-    from jaxfid.configs import TABLE3, PAPER_METRIC
+    from jaxfid.config import TABLE3, PAPER_METRIC
 
     for n in TABLE3:
         v = linear_verdict(build_discrete(table3_config(n)))
@@ -191,7 +191,7 @@ def test_table3_linear_verdicts_match_paper_pattern():
 def test_one_compile_serves_every_configuration_of_a_shape():
     """A second rollout with other configurations of the same layout reuses the compiled
     executable (jit cache size does not grow)."""
-    from jaxfid.rollout import rollout
+    from jaxfid.kernel.rollout import rollout
 
     simulate([table3_config("2", duration=1.0)], [0, 1])
     n0 = rollout._cache_size()
@@ -207,7 +207,7 @@ def test_step_structure_is_exact(monkeypatch):
     13: different motion systems), the aliased outputs' columns equal their lines'
     columns, and a rollout without the structure (every line read, every signal
     computed; noise, holds, records on) gives the same numbers to rounding."""
-    import jaxfid.rollout as R
+    import jaxfid.kernel.rollout as R
     from jaxfid.discrete import stack_systems
 
     for name in ("1", "13"):

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxfid.sweep import load_study, mirror_comparison, plot_study, read_results, resolve_study, run_sweep, study_toml
+from jaxfid.studies.sweep import load_study, mirror_comparison, plot_study, read_results, resolve_study, run_sweep, study_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -188,7 +188,7 @@ def test_ranges_lists_and_motion_filter_parameters():
     assert mo["roll"] == "0.8(0)^2/[0.707,0.5]" and mo["vertical"] == "0.8(0)^2/[0.707,0.6]"
     with pytest.raises(ValueError, match="parameters.motion_gain_roll.*no gain"):
         resolve_study({"base": "nominal", "seeds": 2, "parameters": {"motion_gain_roll": [0.4]}})
-    from jaxfid.sweep import _nominal_for, _plan
+    from jaxfid.studies.sweep import _nominal_for, _plan
 
     d = resolve_study({"base": {"base": "1", "duration": 4.0}, "seeds": 2, "parameters": {"ts": [0.06, 0.03]}})
     plan = _plan(d)
@@ -223,7 +223,7 @@ def test_outputs_with_complex64_dfts_match(tiny_run, tmp_path, monkeypatch):
     to 1e-5 relative (reference: the uninterrupted complex128 run of the fixture)."""
     import shutil
 
-    from jaxfid import rollout
+    from jaxfid.kernel import rollout
 
     study, ref_dir, _ = tiny_run
     out = tmp_path / "out"

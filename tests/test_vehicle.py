@@ -9,7 +9,7 @@ numpy.polyadd.
 import numpy as np
 import pytest
 
-from jaxfid.vehicle import INPUTS, OUTPUTS, STATES, bo105
+from jaxfid.model.vehicle import INPUTS, OUTPUTS, STATES, bo105
 
 S_POINTS = np.array([0.05j, 0.3j, 1j, 2j, 5j, 10j, 40j, 0.4 + 1.5j, -0.5 + 0.2j])
 

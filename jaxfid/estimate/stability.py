@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .discrete import EXT_SIGNALS, OUT_SIGNALS, DiscreteModel
+from ..discrete import EXT_SIGNALS, OUT_SIGNALS, DiscreteModel
 
 __all__ = ["step_maps", "period_map", "linear_verdict", "discrete_statespace", "envelope_growth", "simulated_verdict", "combined_status"]
 

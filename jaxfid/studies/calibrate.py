@@ -1,7 +1,7 @@
 """Calibration of the visual cue model against remnant spectra (SPEC 10; paper Figs. 5-6).
 
 Fits log(dvar) -- and with ``fit_filter`` log(w_f), the break frequency of the cue noise
-filter -- with optax (L-BFGS by default, Adam as an option) through the differentiable scan of :mod:`jaxfid.remnant`, so
+filter -- with optax (L-BFGS by default, Adam as an option) through the differentiable scan of :mod:`jaxfid.studies.remnant`, so
 that the model's normalised effective-remnant PSD (dB) matches a reference curve:
 
     loss(theta) = mean_i (model_db(omega_i) - ref_db(omega_i))^2,  omega_i in band

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import control
 
+from ..config import AXES, MOTION_KINDS
 from .notation import parse
 
 __all__ = ["MOTION_KINDS", "AXES", "AXIS_SIGNAL", "TABLE1", "motion_filter", "check_kind"]
 
-MOTION_KINDS = ("perfect", "large", "small", "static")
-AXES = ("vertical", "lateral", "roll")
 #: [R] vehicle signal each motion axis acts on.
 AXIS_SIGNAL = {"vertical": "hddot", "lateral": "yddot", "roll": "p"}
 

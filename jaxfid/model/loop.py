@@ -2,7 +2,7 @@
 
 Signals (all names used throughout jaxfid):
 
-* externals: ``y_c``, ``ydot_c``, ``h_c`` (commands from :mod:`jaxfid.inverse`);
+* externals: ``y_c``, ``ydot_c``, ``h_c`` (commands from :mod:`jaxfid.model.inverse`);
 * vehicle: ``h, hdot, hddot, y, ydot, yddot, phi, p``, controls ``delta_A``, ``delta_C``;
 * visual (``del_v``-delayed): ``phi_v, y_v, ydot_v, h_v, hdot_v``;
 * motion (``del_m``-delayed, then W(s)): ``p_felt, yddot_felt, hddot_felt``;
@@ -25,6 +25,7 @@ import control
 import numpy as np
 import scipy.optimize
 
+from ..config import CUE_CHANNELS
 from .motion import AXIS_SIGNAL, check_kind, motion_filter, MOTION_KINDS
 from .network import Cue, Delay, Lti, Network, static_block, tf_block
 from .notation import parse
@@ -38,8 +39,6 @@ __all__ = [
 
 INNER = ("roll", "heave")
 OUTER = ("y", "h")
-#: The five visually sensed errors (Fig. 10) and whether each is a rate channel.
-CUE_CHANNELS = {"phi_e": False, "y_e": False, "ydot_e": True, "h_e": False, "hdot_e": True}
 _AXIS_CONTROL = {"roll": "delta_A", "heave": "delta_C"}
 _AXIS_ERROR = {"roll": "phi_e", "heave": "hdot_e"}
 _AXIS_COMMAND = {"roll": "phi_c", "heave": "hdot_c"}

@@ -6,7 +6,7 @@
 * Fig. 7: the PSD for several dvar values, 1/s.
 
 The paper's dvar = 1.0 is drawn in Figs. 5-6 together with the model at the dvar fitted
-to each shipped reference (:func:`jaxfid.calibrate.calibrate`, seeds disjoint from the
+to each shipped reference (:func:`jaxfid.studies.calibrate.calibrate`, seeds disjoint from the
 figure's); ``quick=True`` (short records, few seeds, no calibration) is for headless CI.
 Everything runs with the Agg backend.
 """
@@ -17,7 +17,7 @@ import pathlib
 
 import numpy as np
 
-from .remnant import SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask
+from ..studies.remnant import SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask
 
 __all__ = ["make_figures", "FIGURE_NAMES", "DVAR_SWEEP"]
 
@@ -58,7 +58,7 @@ def make_figures(out_dir, *, seeds: int = 16, quick: bool = False) -> list[pathl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .calibrate import SHIPPED, calibrate, resolve_reference
+    from ..studies.calibrate import SHIPPED, calibrate, resolve_reference
 
     seeds = int(seeds)
     if seeds < 1:

@@ -16,13 +16,23 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from .loop import CUE_CHANNELS
-from .motion import AXES, MOTION_KINDS
+import numpy as np
 
 __all__ = ["SimConfig", "TABLE3", "PAPER_METRIC", "table3_config", "load_config", "config_from_dict",
-           "config_to_dict", "whole_steps", "CHANNELS"]
+           "config_to_dict", "whole_steps", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES", "METRIC_OMEGA", "BAND"]
 
+# -- constants every layer shares (config imports nothing from jaxfid) ---------------------
+#: [P] Table 1 motion systems
+MOTION_KINDS = ("perfect", "large", "small", "static")
+#: [P] Table 1 motion axes
+AXES = ("vertical", "lateral", "roll")
+#: [P] Fig. 8 cue channels: name -> is a rate channel (uses ``dvar_rate`` in Table 3 configs 5-6)
+CUE_CHANNELS = {"phi_e": False, "y_e": False, "ydot_e": True, "h_e": False, "hdot_e": True}
 CHANNELS = tuple(CUE_CHANNELS)  # phi_e, y_e, ydot_e, h_e, hdot_e
+#: [R] the metric's frequency grid: 0.1-10 rad/s, step 0.05 (SPEC 8).
+METRIC_OMEGA = np.round(np.arange(0.1, 10.0 + 1e-9, 0.05), 10)
+#: [R] the metric's integration band, rad/s (SPEC 8)
+BAND = (0.1, 10.0)
 
 
 def whole_steps(name: str, value: float, dt: float, *, minimum: int = 0) -> int:
@@ -259,7 +269,7 @@ def config_from_dict(d: dict, *, where: str = "config") -> SimConfig:
         for ax, txt in mo.items():
             if ax not in AXES:
                 raise ValueError(f"{where}.motion_overrides.{ax}: unknown axis; expected one of {AXES}")
-            from .notation import parse
+            from .model.notation import parse
             try:
                 parse(txt)
             except ValueError as exc:

@@ -22,7 +22,7 @@ differentiable w.r.t. dvar and w_f (:func:`welch`, checked against
 
 Discrete time (SPEC 11): dt = 0.005 s; the pilot+vehicle path from the delayed cue output
 to m is one LTI system discretised exactly for inputs held over a step (ZOH); tau0 is an
-integer-step delay line; the cue follows :func:`jaxfid.visual_cue.step` exactly (hold
+integer-step delay line; the cue follows :func:`jaxfid.model.visual_cue.step` exactly (hold
 every ts/dt steps, one clipped multiplier per hold from ``noise_key(seed, channel)``
 folded with the hold index).  One ``jax.lax.scan`` over time with a pure
 ``_step(carry, c_k) -> (carry, out)``, vmapped over seeds.
@@ -55,9 +55,9 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
-from . import visual_cue
-from .loop import loop_margins
-from .notation import NotationError, parse
+from ..model import visual_cue
+from ..model.loop import loop_margins
+from ..model.notation import NotationError, parse
 
 __all__ = [
     "SumOfSines", "RemnantTask", "LoopMatrices", "RemnantModel", "Records", "PF_FORMS",

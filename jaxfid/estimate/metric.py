@@ -24,7 +24,7 @@ from .hqsf import ensemble_hqsf, per_record_hqsf
 
 __all__ = ["BAND", "axis_metric", "fidelity_metric", "bootstrap_ci", "ensemble_metric", "per_record_metric"]
 
-BAND = (0.1, 10.0)  #: [R] integration range, rad/s
+from ..config import BAND  # [R] integration range, rad/s
 
 
 def _band_mask(omega, band):

@@ -4,7 +4,7 @@
   (``exp(-j w tau)``), both outer loops open at C (phi_c for roll, hdot_c for heave).
 * :func:`ensemble_hqsf`, :func:`per_record_hqsf` -- from the single-frequency DFTs of
   c(t) and u_m(t) that the rollout accumulates inside its scan
-  (:mod:`jaxfid.rollout`): the ensemble H1 estimate
+  (:mod:`jaxfid.kernel.rollout`): the ensemble H1 estimate
   ``|sum_k conj(C_k) U_k| / sum_k |C_k|^2`` and the per-record ratio ``|U_k / C_k|``.
 """
 
@@ -14,8 +14,7 @@ import numpy as np
 
 __all__ = ["METRIC_OMEGA", "analytic_hqsf", "ensemble_hqsf", "per_record_hqsf", "HQSF_COMMAND"]
 
-#: [R] the metric's frequency grid: 0.1-10 rad/s, step 0.05 (SPEC 8).
-METRIC_OMEGA = np.round(np.arange(0.1, 10.0 + 1e-9, 0.05), 10)
+from ..config import METRIC_OMEGA  # [R] the metric's frequency grid (SPEC 8)
 #: Inner-loop command C and proprioceptive signal U_M per axis.
 HQSF_COMMAND = {"roll": ("phi_c", "u_m_roll"), "heave": ("hdot_c", "u_m_heave")}
 
@@ -25,8 +24,8 @@ def analytic_hqsf(net, axis: str, omega=METRIC_OMEGA, *, hold_ts: float | None =
 
     Parameters
     ----------
-    net : jaxfid.network.Network
-        from :func:`jaxfid.loop.build_network` (any motion kind and delays).
+    net : jaxfid.model.network.Network
+        from :func:`jaxfid.model.loop.build_network` (any motion kind and delays).
     hold_ts : float, optional
         include each cue's sample-and-hold as its ts/2 delay (SPEC 6) instead of a wire.
 

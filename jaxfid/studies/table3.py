@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .configs import PAPER_METRIC, TABLE3, config_to_dict, table3_config
-from .metric import BAND, bootstrap_ci, ensemble_metric, per_record_metric
-from .stability import combined_status, linear_verdict, simulated_verdict
+from ..config import PAPER_METRIC, TABLE3, config_to_dict, table3_config
+from ..estimate.metric import BAND, bootstrap_ci, ensemble_metric, per_record_metric
+from ..estimate.stability import combined_status, linear_verdict, simulated_verdict
 
 __all__ = ["COLUMNS", "SUMMARY_KEYS", "summarize_configs", "run_table3", "write_table3", "format_table3", "DEFAULT_SEEDS", "NOMINAL_B_OFFSET", "versions"]
 
@@ -36,7 +36,7 @@ def versions() -> dict:
     import jax
     import scipy
 
-    from . import __version__
+    from .. import __version__
 
     return {"jaxfid": __version__, "python": sys.version.split()[0], "jax": jax.__version__, "numpy": np.__version__,
             "scipy": scipy.__version__, "control": control.__version__, "platform": platform.platform(),
@@ -113,7 +113,7 @@ def summarize_configs(result, indices, nominal_index: int, nominal_B_index: int,
 def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAND, chunk: int | None = None,
                cache_dir=None, progress=None, overrides: dict | None = None, seed0: int = 0) -> dict:
     """Simulate Table 3 and compute every column (see module docstring)."""
-    from .rollout import simulate
+    from .engine import simulate
 
     if n_seeds < 2:
         raise ValueError(f"seeds must be >= 2 (bootstrap interval, ensemble estimate), got {n_seeds}")
@@ -124,8 +124,7 @@ def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAN
     seeds = np.arange(seed0, seed0 + n_seeds)
     seeds_B = seeds + NOMINAL_B_OFFSET
     t0 = time.perf_counter()
-    r = simulate(cfgs + [nomB], [seeds] * len(cfgs) + [seeds_B], dtype=dtype, chunk=chunk, cache_dir=cache_dir,
-                 progress=progress)
+    r = simulate(cfgs + [nomB], [seeds] * len(cfgs) + [seeds_B], dtype=dtype, chunk=chunk, progress=progress)
     wall = time.perf_counter() - t0
     om = r.omega
     iB = len(cfgs)
@@ -141,7 +140,7 @@ def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAN
         if h is not None:
             hq[n] = h
         rows.append(row)
-    from .hqsf import per_record_hqsf
+    from ..estimate.hqsf import per_record_hqsf
 
     per_rec = {n: per_record_hqsf(r.C[i], r.U[i]) for i, n in enumerate(names)}
     return {

@@ -9,7 +9,7 @@ continues where it stopped.
 A study file (TOML) names
 
 * ``base``: ``"nominal"``, a Table 3 number (``1``..``13``) or an inline table in the
-  schema ``jaxfid simulate --config`` reads (:func:`jaxfid.configs.config_from_dict`);
+  schema ``jaxfid simulate --config`` reads (:func:`jaxfid.config.config_from_dict`);
 * ``[parameters]``: each parameter with a list of values or an inclusive range
   ``{start, stop, step}`` (decimal arithmetic: ``0.015 * 3`` is ``0.045``);
 * ``grid``: ``"full"`` (every combination, the last parameter varying fastest) or
@@ -66,8 +66,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .configs import CHANNELS, TABLE3, SimConfig, config_from_dict, config_to_dict, table3_config
-from .motion import AXES, TABLE1
+from ..config import CHANNELS, TABLE3, SimConfig, config_from_dict, config_to_dict, table3_config
+from ..model.motion import AXES, TABLE1
 
 __all__ = ["Study", "load_study", "resolve_study", "run_sweep", "read_results", "plot_study", "sweep_figures",
            "mirror_comparison", "register_cli", "RESULT_COLUMNS", "PARAMETER_NAMES"]
@@ -244,7 +244,7 @@ def _normalise_value(name: str, v, where: str):
     if kind == "filter":
         if not isinstance(v, str):
             raise ValueError(f"{where}: expected a transfer-function shorthand string, got {v!r}")
-        from .notation import parse
+        from ..model.notation import parse
 
         try:
             parse(v)
@@ -347,7 +347,7 @@ def resolve_study(raw: dict, *, where: str = "study") -> Study:
 
 
 def _resolve(raw: dict) -> Study:
-    from .hqsf import METRIC_OMEGA
+    from ..estimate.hqsf import METRIC_OMEGA
     from .table3 import NOMINAL_B_OFFSET
 
     if not isinstance(raw, dict):
@@ -644,8 +644,8 @@ def _write_atomic(path: Path, text: str):
 
 
 def _run_chunk(study: Study, plan: _Plan, ch: _Chunk, path: Path):
-    from .rollout import simulate
-    from .stability import linear_verdict
+    from .engine import simulate
+    from ..estimate.stability import linear_verdict
 
     runs = [plan.runs[j] for j in ch.runs]
     seeds = [study.seeds[ch.s0:ch.s1] + r.seed_offset for r in runs]
@@ -866,9 +866,9 @@ class _Arrays:
 def _gather(study, plan, cdir, gi, bi) -> dict:
     """One block's runs over all seeds: ``{"index": {run: row}, "linear": [...], field:
     array (runs, seeds, ...)}``, filled chunk by chunk (one chunk in memory at a time, no
-    concatenated copies); the DFTs in :func:`jaxfid.rollout.dft_store_dtype` of the whole
+    concatenated copies); the DFTs in :func:`jaxfid.kernel.rollout.dft_store_dtype` of the whole
     study (complex64 for large ones: 8192 seeds x 16 runs fit in 2 GB)."""
-    from .rollout import dft_store_dtype
+    from .engine import dft_store_dtype
 
     chs = sorted((c for c in plan.chunks if c.group == gi and c.block == bi), key=lambda c: c.sblock)
     n_seeds = study.seeds.size
@@ -902,7 +902,7 @@ def _cellp(v) -> str:
 
 
 def _write_outputs(study: Study, plan: _Plan, out: Path):
-    from .hqsf import METRIC_OMEGA, ensemble_hqsf, per_record_hqsf
+    from ..estimate.hqsf import METRIC_OMEGA, ensemble_hqsf, per_record_hqsf
     from .table3 import _cell, summarize_configs
 
     cdir = out / "chunks"
@@ -1227,7 +1227,7 @@ def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: s
 
 
 def _mark_table3(ax, study, x, y, xlim, ylim):
-    from .configs import PAPER_METRIC
+    from ..config import PAPER_METRIC
 
     b = study.base
     for n, (motion, dp, dr, ts, dm, dv) in TABLE3.items():

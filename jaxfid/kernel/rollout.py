@@ -38,7 +38,7 @@ Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchma
   records are opt-in;
 * **cores and devices**: seeds run in tiles of ``tile`` (64 on a CPU) whose working set
   stays in cache for the whole run, one (configuration, tile) after another; the seed
-  axis is sharded over every device with ``jax.shard_map`` (:mod:`jaxfid.devices`).
+  axis is sharded over every device with ``jax.shard_map`` (:mod:`jaxfid.runtime`).
 
 A seed whose state leaves ``bound`` (or stops being finite) in a hold period is marked
 diverged from the end of that period on and excluded from every summary (the test of
@@ -49,22 +49,19 @@ nothing overflows, and the rest of the batch goes on.
 from __future__ import annotations
 
 import functools
-import time as _time
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .configs import SimConfig
-from .discrete import OUT_SIGNALS, DiscreteSystem, Layout, build_discrete, stack_systems
-from .hqsf import METRIC_OMEGA
-from .devices import default_tile, put_seeds, seed_mesh, to_host
-from .inverse import Commands, command_histories, design_inverse
-from .visual_cue import clip_variance, noise_key
+from ..discrete import OUT_SIGNALS, DiscreteSystem, Layout
+from ..model.inverse import Commands
+from ..model.visual_cue import clip_variance, noise_key
 
-__all__ = ["Reductions", "RolloutResult", "shared_inputs", "rollout", "simulate", "commands_for", "N_SEGMENTS", "seed_keys",
-           "step_block", "delay_groups", "dft_basis", "seed_layout", "memory_estimate", "dft_store_dtype"]
+__all__ = ["Reductions", "SharedInputs", "KernelStatic", "kernel_static", "shared_inputs", "rollout", "N_SEGMENTS",
+           "seed_keys", "step_block", "delay_groups", "dft_basis"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 _DFT_SIG = tuple(OUT_SIGNALS.index(s) for s in ("phi_c", "hdot_c", "u_m_roll", "u_m_heave"))
@@ -356,8 +353,50 @@ def _rowsum(a):
     return _tree(jnp.add, a)
 
 
-def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: float, clip: float,
-                 records: bool, block: int, groups: tuple, sys: DiscreteSystem, noise, inp: SharedInputs):
+@dataclass(frozen=True)
+class KernelStatic:
+    """Everything the kernel's shape depends on (one compiled executable per value).
+
+    Attributes
+    ----------
+    lay : Layout
+        the stacked systems' layout (:func:`jaxfid.discrete.stack_systems`).
+    omega : tuple of float
+        the DFT frequencies, rad/s (the metric grid, SPEC 8).
+    dt : float
+        time step, s.
+    bound : float
+        [R] a seed diverges when any state exceeds this magnitude.
+    kappa : float
+        variance of the clipped standard normal (:func:`jaxfid.model.visual_cue.clip_variance`).
+    clip : float
+        [R] noise limit, standard deviations.
+    records : bool
+        also return full time histories (opt-in: they grow with the run).
+    block : int
+        steps per step block (:func:`step_block`; a divisor of the hold period).
+    groups : tuple, optional
+        delay lines read together (:func:`delay_groups`; default: one by one).
+    tile : int, optional
+        seeds per tile (None: all at once; :mod:`jaxfid.kernel.sharding`).
+    mesh : jax.sharding.Mesh, optional
+        a one-axis mesh over local devices; the seed axis is split over it.
+    """
+
+    lay: Layout
+    omega: tuple
+    dt: float
+    bound: float
+    kappa: float
+    clip: float
+    records: bool = False
+    block: int = 1
+    groups: tuple | None = None
+    tile: int | None = None
+    mesh: object = None
+
+
+def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs):
     """Rollout of one configuration for a batch of B seeds.
 
     ``noise``: the seeds' keys (B, n_hold, 2), drawn from per DFT block, or their clipped
@@ -381,6 +420,8 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     of B contiguous values (vectorised) and the block product is ``(O, D) @ (D, B)``;
     the results are returned seeds-major.
     """
+    lay, omega, dt, bound, kappa, clip, records, block = st.lay, st.omega, st.dt, st.bound, st.kappa, st.clip, st.records, st.block
+    groups = st.groups or tuple((i, i + 1) for i in range(lay.n_wf + lay.n_rf))
     dtype = sys.M.dtype
     n, nwf, nrf, nh, N, no = lay.n, lay.n_wf, lay.n_rf, lay.n_hold, lay.period, lay.n_out
     nd = nwf + nrf
@@ -550,7 +591,7 @@ def _rollout_one(lay: Layout, omega: tuple, dt: float, bound: float, kappa: floa
     return red, outs
 
 
-def _rollout_local(one, tile, clip, sys: DiscreteSystem, keys, sets, inp: SharedInputs):
+def _rollout_local(st: KernelStatic, sys: DiscreteSystem, keys, sets, inp: SharedInputs):
     """The configurations x seeds of one device.
 
     ``keys`` (U, B, n_hold, 2) are seed sets, ``sets`` (C,) the set of each configuration.
@@ -559,6 +600,8 @@ def _rollout_local(one, tile, clip, sys: DiscreteSystem, keys, sets, inp: Shared
     shares its seeds, then one configuration after another, so that a (configuration,
     tile)'s working set stays in cache for its whole run.
     """
+    tile, clip = st.tile, st.clip
+    one = functools.partial(_rollout_one, st)
     U, Bl = keys.shape[:2]
     C = sets.shape[0]
     if tile is None or tile >= Bl:
@@ -582,337 +625,37 @@ def _rollout_local(one, tile, clip, sys: DiscreteSystem, keys, sets, inp: Shared
     return red, outs
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "omega", "dt", "bound", "kappa", "clip", "records", "block",
-                                             "groups", "tile", "mesh"))
-def rollout(sys: DiscreteSystem, keys, inp: SharedInputs, sets=None, *, lay: Layout, omega: tuple, dt: float,
-            bound: float, kappa: float, clip: float, records: bool = False, block: int = 1,
-            groups: tuple | None = None, tile: int | None = None, mesh=None):
-    """Rollout of stacked configurations (leading axis of ``sys``).
+@functools.partial(jax.jit, static_argnums=(0,))
+def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, sets=None):
+    """Rollout of stacked configurations (leading axis of ``sys``): a pure function of
+    its arguments, one executable per ``static``.
 
-    ``keys`` (U, B, n_hold, 2): seed sets; ``sets`` (C,) int: each configuration's set
-    (default: one set per configuration).  ``block``: steps per step block
-    (:func:`step_block`; a divisor of the hold period).  ``groups``: delay lines read
-    together (:func:`delay_groups`; default: one by one).  ``tile``: seeds per tile (None:
-    all at once; see :mod:`jaxfid.devices`).  ``mesh``: a one-axis device mesh; the seed
-    axis is split over it (``jax.shard_map``, no communication: seeds are independent),
-    each device running its share.  Returns (Reductions (C, B, ...), records or None).
+    ``keys`` (U, B, n_hold, 2): seed sets (:func:`seed_keys`); ``sets`` (C,) int: each
+    configuration's set (default: one set per configuration).  With ``static.mesh`` the
+    seed axis is split over it (``jax.shard_map``, no communication: seeds are
+    independent), each device running its share.  Returns (Reductions (C, B, ...),
+    records or None).
     """
     if sets is None:
         sets = jnp.arange(keys.shape[0], dtype=jnp.int32)
-    groups = groups or tuple((i, i + 1) for i in range(lay.n_wf + lay.n_rf))
-    one = functools.partial(_rollout_one, lay, omega, dt, bound, kappa, clip, records, block, groups)
-    local = functools.partial(_rollout_local, one, tile, clip)
-    if mesh is None:
+    local = functools.partial(_rollout_local, static)
+    if static.mesh is None:
         return local(sys, keys, sets, inp)
     from jax.sharding import PartitionSpec as Ps
 
-    from .devices import SEED_AXIS
+    from .sharding import SEED_AXIS
 
-    out_specs = (Ps(None, SEED_AXIS), Ps(None, None, SEED_AXIS) if records else None)
-    f = jax.shard_map(local, mesh=mesh, in_specs=(Ps(), Ps(None, SEED_AXIS), Ps(), Ps()), out_specs=out_specs,
+    out_specs = (Ps(None, SEED_AXIS), Ps(None, None, SEED_AXIS) if static.records else None)
+    f = jax.shard_map(local, mesh=static.mesh, in_specs=(Ps(), Ps(None, SEED_AXIS), Ps(), Ps()), out_specs=out_specs,
                       check_vma=False)
     return f(sys, keys, sets, inp)
 
 
-# -- high level -----------------------------------------------------------------------
-#: seeds per device and per tile are padded to a multiple of this (the seed axis is the
-#: vector axis inside the rollout: 63 seeds ran 11% slower than 64, benchmarks/README.md)
-SEED_ALIGN = 8
-
-
-def seed_layout(n_seeds: int, n_dev: int = 1, tile: int | None = -1):
-    """``(tile, padded seed count)`` for ``n_seeds`` over ``n_dev`` devices: each device
-    takes an equal share, split into equal tiles of at most ``tile`` seeds (default: the
-    backend's, :func:`jaxfid.devices.default_tile`), each share or tile a multiple of
-    ``SEED_ALIGN`` once it has that many seeds (padding seeds are copies, dropped after)."""
-    tile = default_tile() if tile == -1 else tile
-    up = lambda k: -(-k // SEED_ALIGN) * SEED_ALIGN if k >= SEED_ALIGN else k
-    per = -(-n_seeds // n_dev)
-    if tile is None or per <= tile:
-        return None, up(per) * n_dev
-    nt = -(-per // tile)
-    t = up(-(-per // nt))
-    return t, t * nt * n_dev
-
-
-@functools.lru_cache(maxsize=8)
-def _design(heave_yfs, roll_cue_on, lateral_text_reading, tau0, pade_order, w_q, w_h):
-    from .discrete import pilot_for
-    return design_inverse(pilot_for(heave_yfs, roll_cue_on, lateral_text_reading, tau0), pade_order=pade_order, w_q=w_q, w_h=w_h)
-
-
-@functools.lru_cache(maxsize=8)
-def _commands(key: tuple, steps: int, dt: float, lead_in: float) -> Commands:
-    return command_histories(steps, dt, lead_in, design=_design(*key))
-
-
-def commands_for(cfg: SimConfig) -> Commands:
-    """The nominal commands shared by every configuration with ``cfg``'s model switches."""
-    key = (cfg.heave_yfs, cfg.roll_cue_on, cfg.lateral_text_reading, cfg.tau0, cfg.pade_order, cfg.w_q, cfg.w_h)
-    return _commands(key, cfg.steps, cfg.dt, cfg.lead_in)
-
-
-class RolloutResult(NamedTuple):
-    """numpy results of :func:`simulate` (leading axes: config, seed)."""
-
-    configs: list
-    seeds: np.ndarray
-    omega: np.ndarray
-    C: np.ndarray  # (n_cfg, B, 2, n_omega) complex DFT of phi_c, hdot_c
-    U: np.ndarray  # (n_cfg, B, 2, n_omega) complex DFT of u_m_roll, u_m_heave
-    rms_err: np.ndarray  # (n_cfg, B, 2) RMS tracking error y, h (ft)
-    max_err: np.ndarray  # (n_cfg, B, 2)
-    peak: np.ndarray
-    env: np.ndarray  # (n_cfg, B, N_SEGMENTS)
-    alive: np.ndarray  # (n_cfg, B) bool
-    diverge_step: np.ndarray
-    records: dict | None
-    models: list
-    commands: Commands
-    timing: dict
-
-
-def _chunk_key(configs, seeds_chunk, omega, dtype, records) -> str:
-    import hashlib
-    import json
-
-    from . import __version__
-    from .configs import config_to_dict
-
-    blob = json.dumps({"v": __version__, "format": 2, "cfg": [config_to_dict(c) for c in configs], "seeds": seeds_chunk.tolist(),
-                       "omega": [float(w) for w in omega], "dtype": dtype, "records": records}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _save_atomic(path, **arrays):
-    import os
-    import tempfile
-
-    d = os.path.dirname(str(path)) or "."
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp.npz")
-    os.close(fd)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
-             chunk: int | None = None, omega=METRIC_OMEGA, progress=None, cache_dir=None,
-             commands: Commands | None = None, dft_store: str | None = None) -> RolloutResult:
-    """Simulate configurations (same model switches, dt, duration) for ``seeds``.
-
-    ``seeds`` is one array used by every configuration (common random numbers) or a list
-    of equally long arrays, one per configuration (an independent nominal ensemble is a
-    configuration with its own seeds).  Seeds run in chunks of ``chunk`` (default: all);
-    results are identical for any chunking because noise depends only on (seed, channel,
-    hold).  ``progress(done, total)`` is called after each chunk.  With ``cache_dir``
-    each finished chunk is written there atomically (write, then rename) and a rerun loads
-    it instead of recomputing: an interrupted run loses at most the two chunks in flight
-    (the one computing and the one whose results are being written meanwhile).
-
-    ``dft_store``: the complex type the per-seed DFTs ``C``, ``U`` are kept in once a chunk
-    is done ('complex128' or 'complex64'; default :func:`dft_store_dtype`: complex128 for
-    float64 runs unless they would exceed ``DFT_STORE_BUDGET_BYTES``, complex64 for float32
-    runs).  The rollout itself always accumulates them in ``dtype``.
-    """
-    configs = list(configs)
-    c0 = configs[0]
-    for c in configs[1:]:
-        if c.model_key() != c0.model_key() or c.cues != c0.cues or c.ts != c0.ts or c.clip != c0.clip or c.bound != c0.bound:
-            raise ValueError(f"simulate: configuration {c.name!r} differs from {c0.name!r} in model switches, dt, duration, ts, cues, clip or bound; run them separately")
-    if isinstance(seeds, (list, tuple)) and len(seeds) and np.ndim(seeds[0]) == 1:
-        seed_sets = [np.asarray(x, dtype=np.int64) for x in seeds]
-        if len(seed_sets) != len(configs) or len({x.size for x in seed_sets}) != 1:
-            raise ValueError("simulate: give one seed array per configuration, all of the same length")
-    else:
-        s1 = np.asarray(seeds, dtype=np.int64).reshape(-1)
-        seed_sets = [s1] * len(configs)
-    seeds = np.stack(seed_sets)  # (n_cfg, B)
-    dt_ = jnp.float32 if dtype == "float32" else jnp.float64
-    if dtype not in ("float32", "float64"):
-        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
-    t0 = _time.perf_counter()
-    models = [build_discrete(c) for c in configs]
-    lay, sys = stack_systems(models)
-    sys = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt_) if np.asarray(a).dtype.kind == "f" else jnp.asarray(a), sys)
-    cmds = commands if commands is not None else commands_for(c0)
-    if cmds.time.size != c0.steps:
-        raise ValueError(f"simulate: commands have {cmds.time.size} steps, the configuration {c0.steps}")
-    inp = shared_inputs(cmds, c0.dt, lay.period, dt_)
-    t_build = _time.perf_counter() - t0
-    n_seeds = seeds.shape[1]
-    mesh = seed_mesh()
-    ndev = 1 if mesh is None else mesh.size
-    chunk = chunk or auto_chunk(len(configs), n_seeds, c0.steps, records=records, dtype=dtype, n_omega=len(omega))
-    chunk = -(-n_seeds // -(-n_seeds // chunk))  # balanced; every chunk padded to one shape (one compile)
-    store = dft_store_dtype(len(configs), n_seeds, dtype=dtype, n_omega=len(omega), dft_store=dft_store)
-    tile, n_pad = seed_layout(chunk, ndev)
-    parts = []
-    t_run = 0.0
-    c_compile = _compile_seconds()
-    kw = dict(lay=lay, omega=tuple(float(w) for w in omega), dt=c0.dt, bound=c0.bound,
-              kappa=clip_variance(c0.clip), clip=c0.clip, records=records,
-              block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), mesh=mesh)
-    if cache_dir is not None:
-        import os
-
-        os.makedirs(cache_dir, exist_ok=True)
-    n_cached = 0
-    out = {"n": (len(configs), n_seeds), "dtype": store}  # the DFTs, filled chunk by chunk (no concatenated copies)
-    pending = None  # the chunk in flight: its host work is done while the next one computes
-
-    def finish(i0, nc, path, red, outs):
-        nonlocal t_run
-        t1 = _time.perf_counter()
-        red = jax.tree_util.tree_map(lambda a: to_host(a)[:, :nc], red)
-        outs = None if outs is None else to_host(outs)[:, :, :nc]
-        t_run += _time.perf_counter() - t1
-        if path is not None:
-            extra = {"outs": outs} if records else {}
-            _save_atomic(path, **red._asdict(), **extra)
-        parts.append(_keep(red, outs, out, i0))
-        del red, outs
-        if progress:
-            progress(min(i0 + chunk, n_seeds), n_seeds)
-
-    for i0 in range(0, n_seeds, chunk):
-        path = None
-        if cache_dir is not None:
-            import os
-
-            path = os.path.join(str(cache_dir), f"chunk_{i0:07d}_{_chunk_key(configs, seeds[:, i0:i0 + chunk], omega, dtype, records)}.npz")
-            if os.path.exists(path):
-                if pending:
-                    finish(*pending)
-                    pending = None
-                z = np.load(path)
-                red = Reductions(*(z[f] for f in Reductions._fields))
-                outs = z["outs"] if records else None
-                parts.append(_keep(red, outs, out, i0))
-                n_cached += 1
-                if progress:
-                    progress(min(i0 + chunk, n_seeds), n_seeds)
-                continue
-        sc = seeds[:, i0:i0 + chunk]
-        nc = sc.shape[1]
-        if n_pad > nc:  # padded with copies of the last seed, dropped below
-            sc = np.concatenate([sc, np.repeat(sc[:, -1:], n_pad - nc, axis=1)], axis=1)
-        uniq, sets = np.unique(sc, axis=0, return_inverse=True)  # configurations sharing seeds share their noise
-        keys = put_seeds(np.stack([np.asarray(seed_keys(s, lay.hold_channels)) for s in uniq]), mesh)
-        t1 = _time.perf_counter()
-        red, outs = rollout(sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32), tile=tile, **kw)  # dispatched
-        t_run += _time.perf_counter() - t1
-        if pending:
-            finish(*pending)
-        pending = (i0, nc, path, red, outs)
-        del red, outs
-    if pending:
-        finish(*pending)
-    cat = lambda f: np.concatenate([getattr(p[0], f) for p in parts], axis=1)
-    C, U = out["C"], out["U"]
-    steps = cmds.time.size
-    rec = None
-    if records:
-        o = np.concatenate([p[1] for p in parts], axis=2)[:, :steps]  # (cfg, steps, B, n_out)
-        rec = {"time": cmds.time}
-        for i, s in enumerate(OUT_SIGNALS):
-            rec[s] = np.moveaxis(o[..., i], 1, 2)  # (cfg, B, steps)
-        rec["held"] = np.moveaxis(o[..., len(OUT_SIGNALS):], 1, 2)  # (cfg, B, steps, n_hold)
-    return RolloutResult(
-        configs, seeds, np.asarray(omega), C, U, np.sqrt(cat("sse") / steps),
-        cat("maxerr"), cat("peak"), cat("env"), cat("alive"), cat("diverge_step"), rec, models, cmds,
-        {"build_s": t_build, "run_s": t_run, "compile_s": _compile_seconds() - c_compile, "chunks_cached": n_cached,
-         "chunk": int(chunk), "devices": int(ndev), "dft_store": str(store)},
-    )
-
-
-def _keep(red: Reductions, outs, out: dict, i0: int):
-    """Copy a chunk's DFTs into the preallocated complex arrays of ``out``; return the rest."""
-    d = np.ascontiguousarray(red.dft)  # (C, B, 4, n_omega, 2): [Re, Im] adjacent, so a complex view costs nothing
-    dc = d.view(np.result_type(d.dtype, np.complex64))[..., 0]  # (C, B, 4, n_omega)
-    if "C" not in out:
-        ct = out.get("dtype") or dc.dtype
-        shape = out["n"] + (2, dc.shape[-1])
-        out["C"], out["U"] = np.empty(shape, ct), np.empty(shape, ct)
-    i1 = i0 + dc.shape[1]
-    out["C"][:, i0:i1], out["U"][:, i0:i1] = dc[:, :, :2], dc[:, :, 2:]
-    return red._replace(dft=None), outs
-
-
-#: memory the chunking keeps a run's working set under: the outputs of the chunk computing,
-#: those of the chunk before it on the device and their host copy (three chunks' outputs)
-CHUNK_BUDGET_BYTES = 384 * 2**20
-#: [R] above this many bytes of per-seed DFTs at complex128, a float64 run keeps them as
-#: complex64 (relative rounding 6e-8, far below any metric's sampling error; measured in
-#: tests/test_performance.py), so that 8192 seeds x 15 configurations fit in 2 GB
-DFT_STORE_BUDGET_BYTES = 512 * 2**20
-
-
-def dft_store_dtype(n_cfg: int, n_seeds: int, *, dtype: str = "float64", n_omega: int = len(METRIC_OMEGA),
-                    dft_store: str | None = None) -> np.dtype:
-    """The complex type :func:`simulate` keeps the per-seed DFTs in (see its ``dft_store``)."""
-    if dft_store is not None:
-        if dft_store not in ("complex128", "complex64"):
-            raise ValueError(f"dft_store must be 'complex128' or 'complex64', got {dft_store!r}")
-        return np.dtype(dft_store)
-    if dtype == "float32":
-        return np.dtype(np.complex64)
-    big = n_cfg * n_seeds * 4 * n_omega * 16 > DFT_STORE_BUDGET_BYTES
-    return np.dtype(np.complex64 if big else np.complex128)
-
-
-def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None = None, records: bool = False,
-                    dtype: str = "float64", n_omega: int = len(METRIC_OMEGA), n_hold: int = 5,
-                    dft_store: str | None = None) -> dict:
-    """Bytes a :func:`simulate` run holds (issue 6): the results, which grow with seeds and
-    configurations only (the DFTs dominate: 4 signals x n_omega complex per seed and
-    configuration, kept as :func:`dft_store_dtype`), and the chunks' working set (the
-    outputs of the chunk computing, of the one before it on the device and its host copy;
-    records, when asked for, grow with steps).  The per-tile scan state is below a few MB and not counted; nor is the
-    interpreter with jax loaded (about 0.5 GB).
-    """
-    item = 4 if dtype == "float32" else 8
-    cdt = dft_store_dtype(n_cfg, n_seeds, dtype=dtype, n_omega=n_omega, dft_store=dft_store)
-    citem = cdt.itemsize
-    per_seed_out = (2 * 4 * n_omega + 2 + 2 + 1 + N_SEGMENTS + 2) * item  # one configuration's reductions
-    rec = steps * (len(OUT_SIGNALS) + n_hold) * item if records else 0
-    result = n_cfg * n_seeds * (4 * n_omega * citem + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
-    chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
-    work = 3 * n_cfg * chunk * (per_seed_out + rec)  # chunk i + 1 computing, chunk i on the device and on the host
-    return {"result_bytes": int(result), "chunk_bytes": int(work), "total_bytes": int(result + work), "chunk": chunk,
-            "dft_store": str(cdt)}
-
-
-def auto_chunk(n_cfg: int, n_seeds: int, steps: int, *, records: bool = False, dtype: str = "float64",
-               n_omega: int = len(METRIC_OMEGA), budget: int = CHUNK_BUDGET_BYTES) -> int:
-    """Seeds per chunk such that a chunk's working set stays under ``budget`` bytes (at
-    least 64 seeds, whole multiples of 64 below the total)."""
-    one = memory_estimate(n_cfg, 1, steps, chunk=1, records=records, dtype=dtype, n_omega=n_omega)["chunk_bytes"]
-    c = max(64, int(budget // max(one, 1)) // 64 * 64)
-    return int(min(n_seeds, c))
-
-
-def memory_note(n_cfg: int, n_seeds: int, steps: int, *, dtype: str = "float64", chunk: int | None = None,
-                records: bool = False) -> str:
-    """One line with :func:`memory_estimate` for a job, printed before it starts."""
-    chunk = chunk or auto_chunk(n_cfg, n_seeds, steps, records=records, dtype=dtype)
-    m = memory_estimate(n_cfg, n_seeds, steps, chunk=chunk, records=records, dtype=dtype)
-    mb = lambda b: f"{b / 2**20:.0f} MB"
-    return (f"memory estimate: {mb(m['total_bytes'])} = results {mb(m['result_bytes'])} ({n_cfg} configurations x "
-            f"{n_seeds} seeds, {dtype}, DFTs kept as {m['dft_store']}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds), "
-            f"plus about 0.5 GB for Python and JAX")
-
-
-_COMPILE_S = [0.0]
-
-
-def _on_duration(event: str, seconds: float, **kw):
-    if event.startswith("/jax/core/compile/") or event.startswith("/jax/compilation_cache/"):
-        _COMPILE_S[0] += float(seconds)
-
-
-def _compile_seconds() -> float:
-    """Seconds jax has spent tracing, lowering and compiling in this process."""
-    return _COMPILE_S[0]
-
-
-jax.monitoring.register_event_duration_secs_listener(_on_duration)
+def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
+                  records: bool = False, tile: int | None = None, mesh=None) -> KernelStatic:
+    """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
+    the delay groups from its delays."""
+    return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
+                        kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
+                        block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
+                        mesh=mesh)

@@ -5,7 +5,7 @@ A :class:`Network` is a list of elements, each reading and writing named signals
 * :class:`Lti` -- any linear time-invariant block (a :class:`control.StateSpace`),
 * :class:`Delay` -- a pure time delay ``tau``,
 * :class:`Cue` -- a visual cue model (sample-and-hold, multiplicative noise, filter F(s);
-  :mod:`jaxfid.visual_cue`).
+  :mod:`jaxfid.model.visual_cue`).
 
 :meth:`Network.core` assembles every LTI block into one linear system whose inputs are
 the outputs of the elements left as *ports* (delays, holds, noise multipliers) plus the

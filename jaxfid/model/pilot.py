@@ -52,7 +52,7 @@ class InnerLoop:
         on p [R]).
     K_PF : float or None
         [R] proprioceptive gain, Y_PF = K_PF.  ``None`` means "solve for the inner-loop
-        crossover" (:func:`jaxfid.loop.solve_k_pf`); the solved value is never typed in.
+        crossover" (:func:`jaxfid.model.loop.solve_k_pf`); the solved value is never typed in.
     """
 
     Y_e: str

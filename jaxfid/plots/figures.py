@@ -14,8 +14,8 @@ __all__ = ["nominal_records", "table3_figures", "make_all"]
 
 def nominal_records(seed: int = 0):
     """Records of the nominal run (with and without cue noise) for Figs. 12-14."""
-    from .configs import table3_config
-    from .rollout import simulate
+    from ..config import table3_config
+    from ..studies.engine import simulate
 
     cfgs = [table3_config("nominal"), table3_config("nominal", noise=False, name="nominal_no_noise")]
     return simulate(cfgs, [seed], records=True)
@@ -32,10 +32,10 @@ def _plt():
 
 def table3_figures(res: dict, rec, out_dir) -> list[Path]:
     """Figs. 12-20 from a :func:`jaxfid.table3.run_table3` result and nominal records."""
-    from .discrete import config_pilot
-    from .configs import table3_config
-    from .hqsf import analytic_hqsf
-    from .loop import build_network
+    from ..discrete import config_pilot
+    from ..config import table3_config
+    from ..estimate.hqsf import analytic_hqsf
+    from ..model.loop import build_network
 
     plt = _plt()
     out = Path(out_dir)
@@ -133,7 +133,7 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
 
 def make_all(out_dir, *, seeds: int = 32, remnant_seeds: int | None = None, quick: bool = False, progress=None) -> list[Path]:
     """Every figure of the project (``jaxfid figures``)."""
-    from .table3 import run_table3
+    from ..studies.table3 import run_table3
 
     res = run_table3(seeds, progress=progress)
     rec = nominal_records()
@@ -144,7 +144,7 @@ def make_all(out_dir, *, seeds: int = 32, remnant_seeds: int | None = None, quic
     if remnant_seeds is not None:
         kw["seeds"] = remnant_seeds
     paths += list(remnant_figures(out_dir, **kw))
-    from .sweep import sweep_figures
+    from ..studies.sweep import sweep_figures
 
     paths += list(sweep_figures(out_dir, quick=quick, progress=progress))
     return paths

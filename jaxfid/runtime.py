@@ -1,0 +1,212 @@
+"""Process-wide settings, changed only when asked: :func:`configure` (python-control's
+``control/config.py`` and diffrax's test ``conftest.py`` are the models).
+
+Importing jaxfid changes nothing: no ``XLA_FLAGS``, no jax config, no lowering
+registered.  :func:`configure` does each of these, says what it did, and is called by the
+CLI, by ``tests/conftest.py`` and (with its defaults, when nothing has called it yet) by
+the front door's functions (:func:`ensure_configured`).
+
+What it can set:
+
+* ``x64``: jax's float64 (``jax_enable_x64``); float64 is jaxfid's reference precision
+  (SPEC 11), float32 a per-run option.  A float64 run without it raises
+  (:func:`require_x64`), never silently running in float32.
+* ``cpu_codegen``: :data:`CPU_XLA_FLAGS` added to ``XLA_FLAGS`` (XLA CPU's loop emitters:
+  the rollout's many small elementwise fusions run faster, compilation is 40% shorter,
+  results bit-identical; ``benchmarks/README.md``).  Only before jax starts its backend,
+  never over the user's own setting of the flag, only on the jaxlib it was measured on.
+* ``threefry``: jax's unrolled threefry2x32 lowering on the CPU (the same bits; the noise
+  2x faster).  Uses jax internals: a no-op if they move.
+* ``devices``: on a CPU, that many host devices (``--xla_force_host_platform_device_count``
+  / ``jax_num_cpu_devices``; default: one per core), which XLA needs to use every core
+  for this scan; only before jax starts.  Every command then runs on a mesh over the
+  process's local devices (:func:`jaxfid.kernel.sharding.seed_mesh`).
+* a ``jax.monitoring`` listener that counts compile seconds (:func:`compile_seconds`).
+
+Environment switches kept for scripts: ``JAXFID_XLA_FLAGS=0`` and
+``JAXFID_THREEFRY_UNROLLED=0`` turn the two code-generation choices off.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+__all__ = ["configure", "ensure_configured", "configured", "require_x64", "backend_started", "compile_seconds",
+           "CPU_XLA_FLAGS", "CPU_XLA_FLAGS_JAXLIB"]
+
+#: XLA CPU flags :func:`configure` adds to ``XLA_FLAGS`` before jax starts (an engine
+#: setting that changes no number; README, ``benchmarks/README.md``): XLA's LLVM loop
+#: emitters instead of its newer fusion emitters.  1024 seeds x 30 s 0.57-0.59 ->
+#: 0.45-0.53 s, compilation 3.5 -> 2.1 s, results bit-identical (jaxlib 0.10.2).
+CPU_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+#: jaxlib versions [low, high) on which ``CPU_XLA_FLAGS`` were measured (an unknown flag aborts XLA)
+CPU_XLA_FLAGS_JAXLIB = ((0, 10), (0, 11))
+
+_STATE: dict = {}  # what configure() did, once it has run
+_COMPILE_S = [0.0]
+
+
+def _off(var: str) -> bool:
+    return os.environ.get(var, "1").strip().lower() in ("0", "off", "false", "no")
+
+
+def backend_started() -> bool:
+    """Whether jax has started a backend (after which XLA_FLAGS are ignored)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # noqa: BLE001 - private API: assume the worst
+        return True
+
+
+def _jaxlib_version() -> tuple:
+    try:
+        from importlib.metadata import version
+
+        return tuple(int(p) for p in version("jaxlib").split(".")[:2])
+    except Exception:  # noqa: BLE001 - no jaxlib metadata: apply nothing
+        return ()
+
+
+def set_cpu_codegen() -> list:
+    """Add :data:`CPU_XLA_FLAGS` to ``XLA_FLAGS`` if jax's backend has not started;
+    returns the flags added (none when it has started, the user opted out or already
+    chose, or the jaxlib is not one they were measured on)."""
+    if _off("JAXFID_XLA_FLAGS") or backend_started():
+        return []
+    lo, hi = CPU_XLA_FLAGS_JAXLIB
+    if not lo <= _jaxlib_version() < hi:
+        return []
+    have = os.environ.get("XLA_FLAGS", "").split()
+    add = [f for f in CPU_XLA_FLAGS if not any(h.split("=")[0] == f.split("=")[0] for h in have)]
+    if add:
+        os.environ["XLA_FLAGS"] = " ".join(have + add)
+    return add
+
+
+def unrolled_threefry_on_cpu() -> bool:
+    """Lower jax's threefry2x32 hash on the CPU as jax lowers it on every other platform:
+    its 20 rounds unrolled, instead of a 5-trip XLA loop (jax's CPU default, for shorter
+    compilation).  The same hash, so the same bits and noise (checked against the
+    Random123 known-answer vectors and the rolled lowering, ``tests/test_performance.py``),
+    drawn about 2x faster: 6.0 -> 3.0 ms for a tile's 165 000 normals, about 6% of the
+    rollout benchmark.  Uses jax internals: when they are not where jax 0.10 has them, or
+    ``JAXFID_THREEFRY_UNROLLED=0``, nothing changes.  Returns whether it applies."""
+    if _off("JAXFID_THREEFRY_UNROLLED"):
+        return False
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_lowering_rule, platform="cpu")
+        return True
+    except (ImportError, AttributeError):
+        return False
+
+
+def set_host_devices(n: int | None) -> bool:
+    """Ask XLA for ``n`` CPU host devices (no-op for n <= 1).  Returns whether it applies:
+    False (with a warning) when jax's backend has already started."""
+    if not n or int(n) <= 1:
+        return True
+    if backend_started():
+        warnings.warn("jaxfid: host devices must be set before jax starts; --devices ignored", stacklevel=2)
+        return False
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
+    os.environ["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={int(n)}"])
+    if "jax" in sys.modules:  # the same through jax's own option (which wins over the flag when set)
+        try:
+            sys.modules["jax"].config.update("jax_num_cpu_devices", int(n))
+        except Exception:  # noqa: BLE001 - older jax: the flag alone does it
+            pass
+    return True
+
+
+def _on_duration(event: str, seconds: float, **kw):
+    if event.startswith("/jax/core/compile/") or event.startswith("/jax/compilation_cache/"):
+        _COMPILE_S[0] += float(seconds)
+
+
+def compile_seconds() -> float:
+    """Seconds jax has spent tracing, lowering and compiling in this process since
+    :func:`configure` registered its listener (0 before)."""
+    return _COMPILE_S[0]
+
+
+def configure(*, x64: bool = True, cpu_codegen: bool = True, threefry: bool = True, devices: int | None = None,
+              verbose: bool = False) -> dict:
+    """Set jaxfid's process-wide choices; returns (and with ``verbose`` prints) what it did.
+
+    Parameters
+    ----------
+    x64 : bool
+        Enable jax's float64 (default True).
+    cpu_codegen : bool
+        Add :data:`CPU_XLA_FLAGS` to ``XLA_FLAGS`` (only before jax starts).
+    threefry : bool
+        Register jax's unrolled threefry lowering on the CPU.
+    devices : int, optional
+        CPU host devices (default: one per core, ``os.cpu_count()``); must be >= 1.  Only
+        before jax starts; afterwards whatever jax has is used, with a note.
+
+    A second call changes only what can still change (x64) and returns the combined record.
+    """
+    if devices is not None:
+        if isinstance(devices, bool) or not isinstance(devices, int) or devices < 1:
+            raise ValueError(f"devices must be an integer >= 1, got {devices!r}")
+        ncpu = os.cpu_count() or 1
+        if devices > ncpu:
+            warnings.warn(f"jaxfid: devices = {devices} is more than this machine's {ncpu} cores; "
+                          f"the extra devices share cores and run no faster", stacklevel=2)
+    did = dict(_STATE) if _STATE else {"xla_flags_added": [], "host_devices": None, "threefry_unrolled": False,
+                                       "compile_listener": False}
+    started = backend_started()
+    if cpu_codegen and not started:
+        did["xla_flags_added"] = did["xla_flags_added"] + set_cpu_codegen()
+    if not started:
+        n = devices if devices is not None else (os.cpu_count() or 1)
+        if n > 1 and set_host_devices(n):
+            did["host_devices"] = int(n)
+    elif devices is not None and _STATE.get("host_devices") != devices:
+        did["note"] = "jax had started already: XLA flags and host devices unchanged"
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(x64))
+    did["x64"] = bool(x64)
+    if threefry and not did["threefry_unrolled"]:
+        did["threefry_unrolled"] = unrolled_threefry_on_cpu()
+    if not did["compile_listener"]:
+        jax.monitoring.register_event_duration_secs_listener(_on_duration)
+        did["compile_listener"] = True
+    _STATE.clear()
+    _STATE.update(did)
+    if verbose:
+        print(f"jaxfid runtime: {did}", file=sys.stderr)
+    return dict(did)
+
+
+def configured() -> dict | None:
+    """What :func:`configure` did, or None if it has not run."""
+    return dict(_STATE) if _STATE else None
+
+
+def ensure_configured() -> dict:
+    """:func:`configure` with its defaults unless it has run already (the front door's
+    functions call this, so a notebook gets the same engine as the CLI)."""
+    return configured() or configure()
+
+
+def require_x64(dtype: str) -> None:
+    """Raise when a float64 run is asked for while jax's x64 is off (it would silently
+    run in float32)."""
+    if dtype == "float64":
+        import jax
+
+        if not jax.config.jax_enable_x64:
+            raise ValueError("dtype = 'float64' needs jax's x64: call jaxfid.runtime.configure() (x64=True) first, "
+                             "or ask for dtype = 'float32'")

@@ -1,0 +1,344 @@
+"""The study engine: chunks of (configurations x seeds) through the kernel, pipelined,
+within a memory budget, resumable (issue 12).
+
+Every job -- one configuration (:func:`simulate`), Table 3, a sweep -- is a list of
+:class:`Chunk`\\ s: configurations that share a layout (one stacked system, one set of
+commands) on a range of seeds.  :func:`execute` runs them one after another on a mesh over
+this process's local devices (:func:`jaxfid.kernel.sharding.seed_mesh`), dispatching the
+next chunk before the host work of the last (its transfer, its checkpoint, storing it),
+so the devices never wait for copies; a chunk found in the store is loaded instead of
+recomputed.  An interrupted run loses at most the two chunks in flight.
+
+Noise depends only on (seed, channel, hold) (common random numbers), so a configuration's
+result depends neither on which other configurations share its chunk nor on the
+chunking of its seeds.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import METRIC_OMEGA, SimConfig
+from ..discrete import OUT_SIGNALS, Problem, prepare, same_layout_fields
+from ..kernel.rollout import N_SEGMENTS, Reductions, kernel_static, rollout, seed_keys, shared_inputs
+from ..kernel.sharding import default_tile, put_seeds, seed_mesh, to_host
+from ..model.inverse import Commands
+from ..runtime import compile_seconds, ensure_configured, require_x64
+
+__all__ = ["Chunk", "execute", "simulate", "RolloutResult", "seed_layout", "SEED_ALIGN", "memory_estimate",
+           "auto_chunk", "memory_note", "dft_store_dtype", "CHUNK_BUDGET_BYTES", "DFT_STORE_BUDGET_BYTES",
+           "REDUCTION_FIELDS"]
+
+#: seeds per device and per tile are padded to a multiple of this (the seed axis is the
+#: vector axis inside the rollout: 63 seeds ran 11% slower than 64, benchmarks/README.md)
+SEED_ALIGN = 8
+#: what a finished chunk holds, per configuration and seed (``dft`` as [Re, Im] pairs)
+REDUCTION_FIELDS = Reductions._fields
+
+
+def seed_layout(n_seeds: int, n_dev: int = 1, tile: int | None = -1):
+    """``(tile, padded seed count)`` for ``n_seeds`` over ``n_dev`` devices: each device
+    takes an equal share, split into equal tiles of at most ``tile`` seeds (default: the
+    backend's, :func:`jaxfid.kernel.sharding.default_tile`), each share or tile a multiple of
+    ``SEED_ALIGN`` once it has that many seeds (padding seeds are copies, dropped after)."""
+    tile = default_tile() if tile == -1 else tile
+    up = lambda k: -(-k // SEED_ALIGN) * SEED_ALIGN if k >= SEED_ALIGN else k
+    per = -(-n_seeds // n_dev)
+    if tile is None or per <= tile:
+        return None, up(per) * n_dev
+    nt = -(-per // tile)
+    t = up(-(-per // nt))
+    return t, t * nt * n_dev
+
+
+class Chunk(NamedTuple):
+    """Configurations of one layout on one seed range: the unit of work and of storage.
+
+    ``seeds`` is (n_configs, B): each configuration's seeds (an independent nominal
+    ensemble is a configuration with its own seeds).  ``name`` identifies the chunk in a
+    store (None: not stored)."""
+
+    configs: tuple
+    seeds: np.ndarray
+    name: str | None = None
+
+
+def _check_dtype(dtype: str):
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    require_x64(dtype)
+
+
+def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=METRIC_OMEGA,
+            load: Callable | None = None, save: Callable | None = None, done: Callable | None = None,
+            commands: Commands | None = None, devices: int | None = None) -> dict:
+    """Run ``chunks`` (:class:`Chunk`) through the kernel.
+
+    Parameters
+    ----------
+    load : callable(chunk) -> dict or None, optional
+        A finished chunk's arrays from the store (None: compute it).
+    save : callable(chunk, arrays, problem), optional
+        Store a computed chunk (atomically: the store's job).
+    done : callable(chunk, arrays, problem or None)
+        Receives every chunk's arrays (``REDUCTION_FIELDS`` as numpy, leading axes
+        (config, seed), plus ``outs`` with ``records``), computed or loaded, in order.
+    commands : Commands, optional
+        Replace the configurations' nominal commands (every chunk).
+    devices : int, optional
+        Use the first ``devices`` local devices (default: all).
+
+    Returns timing: ``build_s``, ``run_s``, ``compile_s``, ``chunks_cached``, ``devices``.
+    """
+    ensure_configured()
+    _check_dtype(dtype)
+    dt_ = jnp.float32 if dtype == "float32" else jnp.float64
+    mesh = seed_mesh(devices)
+    ndev = 1 if mesh is None else mesh.size
+    t_build = t_run = 0.0
+    c_compile = compile_seconds()
+    n_cached = 0
+    prepared = {}  # configurations tuple -> (Problem, jax system, inputs, static)
+    pending = None  # the chunk in flight: its host work is done while the next one computes
+
+    def problem_for(configs):
+        nonlocal t_build
+        if configs not in prepared:
+            t0 = _time.perf_counter()
+            prob = prepare(configs, commands=commands)
+            sys = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt_) if np.asarray(a).dtype.kind == "f"
+                                         else jnp.asarray(a), prob.system)
+            inp = shared_inputs(prob.commands, configs[0].dt, prob.layout.period, dt_)
+            prepared.clear()  # one problem alive at a time (chunks of one block come together)
+            prepared[configs] = (prob, sys, inp)
+            t_build += _time.perf_counter() - t0
+        return prepared[configs]
+
+    def finish(ch, nc, prob, red, outs):
+        nonlocal t_run
+        t1 = _time.perf_counter()
+        arrays = {f: to_host(getattr(red, f))[:, :nc] for f in REDUCTION_FIELDS}
+        if records:
+            arrays["outs"] = to_host(outs)[:, :, :nc]
+        t_run += _time.perf_counter() - t1
+        del red, outs
+        if save is not None and ch.name is not None:
+            save(ch, arrays, prob)
+        if done is not None:
+            done(ch, arrays, prob)
+
+    for ch in chunks:
+        if load is not None and ch.name is not None:
+            got = load(ch)
+            if got is not None:
+                if pending:
+                    finish(*pending)
+                    pending = None
+                n_cached += 1
+                if done is not None:
+                    done(ch, got, None)
+                continue
+        configs = tuple(ch.configs)
+        prob, sys, inp = problem_for(configs)
+        sc = np.asarray(ch.seeds, dtype=np.int64)
+        nc = sc.shape[1]
+        tile, n_pad = seed_layout(nc, ndev)
+        if n_pad > nc:  # padded with copies of the last seed, dropped in finish
+            sc = np.concatenate([sc, np.repeat(sc[:, -1:], n_pad - nc, axis=1)], axis=1)
+        uniq, sets = np.unique(sc, axis=0, return_inverse=True)  # configurations sharing seeds share their noise
+        keys = put_seeds(np.stack([np.asarray(seed_keys(s, prob.layout.hold_channels)) for s in uniq]), mesh)
+        c0 = configs[0]
+        st = kernel_static(prob.layout, prob.system, omega=omega, dt=c0.dt, bound=c0.bound, clip=c0.clip,
+                           records=records, tile=tile, mesh=mesh)
+        t1 = _time.perf_counter()
+        red, outs = rollout(st, sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32))  # dispatched
+        t_run += _time.perf_counter() - t1
+        if pending:
+            finish(*pending)
+        pending = (ch, nc, prob, red, outs)
+        del red, outs
+    if pending:
+        finish(*pending)
+    return {"build_s": t_build, "run_s": t_run, "compile_s": compile_seconds() - c_compile, "chunks_cached": n_cached,
+            "devices": int(ndev)}
+
+
+class RolloutResult(NamedTuple):
+    """numpy results of :func:`simulate` (leading axes: config, seed)."""
+
+    configs: list
+    seeds: np.ndarray
+    omega: np.ndarray
+    C: np.ndarray  # (n_cfg, B, 2, n_omega) complex DFT of phi_c, hdot_c
+    U: np.ndarray  # (n_cfg, B, 2, n_omega) complex DFT of u_m_roll, u_m_heave
+    rms_err: np.ndarray  # (n_cfg, B, 2) RMS tracking error y, h (ft)
+    max_err: np.ndarray  # (n_cfg, B, 2)
+    peak: np.ndarray
+    env: np.ndarray  # (n_cfg, B, N_SEGMENTS)
+    alive: np.ndarray  # (n_cfg, B) bool
+    diverge_step: np.ndarray
+    records: dict | None
+    models: list
+    commands: Commands
+    timing: dict
+
+
+def dft_view(d: np.ndarray) -> np.ndarray:
+    """[Re, Im] pairs (..., 4, n_omega, 2) as complex (..., 4, n_omega) without a copy
+    when contiguous."""
+    d = np.ascontiguousarray(d)
+    return d.view(np.result_type(d.dtype, np.complex64))[..., 0]
+
+
+def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
+             chunk: int | None = None, omega=METRIC_OMEGA, progress=None, commands: Commands | None = None,
+             dft_store: str | None = None, devices: int | None = None) -> RolloutResult:
+    """Simulate configurations of one layout (same model switches, dt, duration, ts, cues,
+    clip, bound) for ``seeds``, in memory.
+
+    ``seeds`` is one array used by every configuration (common random numbers) or a list
+    of equally long arrays, one per configuration (an independent nominal ensemble is a
+    configuration with its own seeds).  Seeds run in chunks of ``chunk`` (default:
+    :func:`auto_chunk`); results are identical for any chunking because noise depends
+    only on (seed, channel, hold).  ``progress(done, total)`` is called after each chunk.
+
+    ``dft_store``: the complex type the per-seed DFTs ``C``, ``U`` are kept in once a chunk
+    is done ('complex128' or 'complex64'; default :func:`dft_store_dtype`: complex128 for
+    float64 runs unless they would exceed ``DFT_STORE_BUDGET_BYTES``, complex64 for float32
+    runs).  The rollout itself always accumulates them in ``dtype``.
+    """
+    configs = list(configs)
+    c0 = configs[0]
+    for c in configs[1:]:
+        if same_layout_fields(c) != same_layout_fields(c0):
+            raise ValueError(f"simulate: configuration {c.name!r} differs from {c0.name!r} in model switches, dt, "
+                             f"duration, ts, cues, clip or bound; run them separately")
+    if isinstance(seeds, (list, tuple)) and len(seeds) and np.ndim(seeds[0]) == 1:
+        seed_sets = [np.asarray(x, dtype=np.int64) for x in seeds]
+        if len(seed_sets) != len(configs) or len({x.size for x in seed_sets}) != 1:
+            raise ValueError("simulate: give one seed array per configuration, all of the same length")
+    else:
+        s1 = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        seed_sets = [s1] * len(configs)
+    seeds = np.stack(seed_sets)  # (n_cfg, B)
+    ensure_configured()
+    _check_dtype(dtype)
+    n_cfg, n_seeds = seeds.shape
+    chunk = chunk or auto_chunk(n_cfg, n_seeds, c0.steps, records=records, dtype=dtype, n_omega=len(omega))
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1 seed, got {chunk}")
+    chunk = -(-n_seeds // -(-n_seeds // chunk))  # balanced; every chunk padded to one shape (one compile)
+    store = dft_store_dtype(n_cfg, n_seeds, dtype=dtype, n_omega=len(omega), dft_store=dft_store)
+    shape = (n_cfg, n_seeds, 2, len(omega))
+    C, U = np.empty(shape, store), np.empty(shape, store)
+    rest = {f: [] for f in REDUCTION_FIELDS if f != "dft"}
+    outs, models = [], []
+    i0s = list(range(0, n_seeds, chunk))
+    chunks = [Chunk(tuple(configs), seeds[:, i0:i0 + chunk]) for i0 in i0s]
+    at = {"i": 0}
+
+    def done(ch, arrays, prob):
+        i0 = i0s[at["i"]]
+        at["i"] += 1
+        dc = dft_view(arrays["dft"])
+        i1 = i0 + dc.shape[1]
+        C[:, i0:i1], U[:, i0:i1] = dc[:, :, :2], dc[:, :, 2:]
+        for f in rest:
+            rest[f].append(arrays[f])
+        if records:
+            outs.append(arrays["outs"])
+        if prob is not None and not models:
+            models.extend(prob.models)
+        if progress:
+            progress(i1, n_seeds)
+
+    timing = execute(chunks, dtype=dtype, records=records, omega=omega, done=done, commands=commands, devices=devices)
+    cat = {f: np.concatenate(v, axis=1) for f, v in rest.items()}
+    cmds = commands if commands is not None else prepare_commands(c0)
+    steps = cmds.time.size
+    rec = None
+    if records:
+        o = np.concatenate(outs, axis=2)[:, :steps]  # (cfg, steps, B, n_out)
+        rec = {"time": cmds.time}
+        for i, s in enumerate(OUT_SIGNALS):
+            rec[s] = np.moveaxis(o[..., i], 1, 2)  # (cfg, B, steps)
+        rec["held"] = np.moveaxis(o[..., len(OUT_SIGNALS):], 1, 2)  # (cfg, B, steps, n_hold)
+    timing.update(chunk=int(chunk), dft_store=str(store))
+    return RolloutResult(
+        configs, seeds, np.asarray(omega), C, U, np.sqrt(cat["sse"] / steps), cat["maxerr"], cat["peak"], cat["env"],
+        cat["alive"], cat["diverge_step"], rec, models, cmds, timing)
+
+
+def prepare_commands(cfg: SimConfig) -> Commands:
+    from ..discrete import commands_for
+
+    return commands_for(cfg)
+
+
+#: memory the chunking keeps a run's working set under: the outputs of the chunk computing,
+#: those of the chunk before it on the device and their host copy (three chunks' outputs)
+CHUNK_BUDGET_BYTES = 384 * 2**20
+#: [R] above this many bytes of per-seed DFTs at complex128, a float64 run keeps them as
+#: complex64 (relative rounding 6e-8, far below any metric's sampling error; measured in
+#: tests/test_performance.py), so that 8192 seeds x 15 configurations fit in 2 GB
+DFT_STORE_BUDGET_BYTES = 512 * 2**20
+
+
+def dft_store_dtype(n_cfg: int, n_seeds: int, *, dtype: str = "float64", n_omega: int = len(METRIC_OMEGA),
+                    dft_store: str | None = None) -> np.dtype:
+    """The complex type a job keeps the per-seed DFTs in (see :func:`simulate`'s ``dft_store``)."""
+    if dft_store is not None:
+        if dft_store not in ("complex128", "complex64"):
+            raise ValueError(f"dft_store must be 'complex128' or 'complex64', got {dft_store!r}")
+        return np.dtype(dft_store)
+    if dtype == "float32":
+        return np.dtype(np.complex64)
+    big = n_cfg * n_seeds * 4 * n_omega * 16 > DFT_STORE_BUDGET_BYTES
+    return np.dtype(np.complex64 if big else np.complex128)
+
+
+def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None = None, records: bool = False,
+                    dtype: str = "float64", n_omega: int = len(METRIC_OMEGA), n_hold: int = 5,
+                    dft_store: str | None = None) -> dict:
+    """Bytes a job holds (issue 6): the results, which grow with seeds and configurations
+    only (the DFTs dominate: 4 signals x n_omega complex per seed and configuration, kept
+    as :func:`dft_store_dtype`), and the chunks' working set (the outputs of the chunk
+    computing, of the one before it on the device and its host copy; records, when asked
+    for, grow with steps).  The per-tile scan state is below a few MB and not counted;
+    nor is the interpreter with jax loaded (about 0.5 GB).
+    """
+    item = 4 if dtype == "float32" else 8
+    cdt = dft_store_dtype(n_cfg, n_seeds, dtype=dtype, n_omega=n_omega, dft_store=dft_store)
+    citem = cdt.itemsize
+    per_seed_out = (2 * 4 * n_omega + 2 + 2 + 1 + N_SEGMENTS + 2) * item  # one configuration's reductions
+    rec = steps * (len(OUT_SIGNALS) + n_hold) * item if records else 0
+    result = n_cfg * n_seeds * (4 * n_omega * citem + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
+    chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
+    work = 3 * n_cfg * chunk * (per_seed_out + rec)  # chunk i + 1 computing, chunk i on the device and on the host
+    return {"result_bytes": int(result), "chunk_bytes": int(work), "total_bytes": int(result + work), "chunk": chunk,
+            "dft_store": str(cdt)}
+
+
+def auto_chunk(n_cfg: int, n_seeds: int, steps: int, *, records: bool = False, dtype: str = "float64",
+               n_omega: int = len(METRIC_OMEGA), budget: int = CHUNK_BUDGET_BYTES) -> int:
+    """Seeds per chunk such that a chunk's working set stays under ``budget`` bytes (at
+    least 64 seeds, whole multiples of 64 below the total)."""
+    one = memory_estimate(n_cfg, 1, steps, chunk=1, records=records, dtype=dtype, n_omega=n_omega)["chunk_bytes"]
+    c = max(64, int(budget // max(one, 1)) // 64 * 64)
+    return int(min(n_seeds, c))
+
+
+def memory_note(n_cfg: int, n_seeds: int, steps: int, *, dtype: str = "float64", chunk: int | None = None,
+                records: bool = False) -> str:
+    """One line with :func:`memory_estimate` for a job, printed before it starts."""
+    chunk = chunk or auto_chunk(n_cfg, n_seeds, steps, records=records, dtype=dtype)
+    m = memory_estimate(n_cfg, n_seeds, steps, chunk=chunk, records=records, dtype=dtype)
+    mb = lambda b: f"{b / 2**20:.0f} MB"
+    return (f"memory estimate: {mb(m['total_bytes'])} = results {mb(m['result_bytes'])} ({n_cfg} configurations x "
+            f"{n_seeds} seeds, {dtype}, DFTs kept as {m['dft_store']}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds), "
+            f"plus about 0.5 GB for Python and JAX")
