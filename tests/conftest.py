@@ -1,13 +1,15 @@
-"""Test setup (STYLE 8): float64 JAX, headless matplotlib, tests/ importable."""
+"""Test setup (STYLE 8, diffrax's test conftest): jaxfid's runtime configured here, once --
+float64 JAX, the CPU code-generation choices, one device (tests that need several run a
+subprocess) -- headless matplotlib, tests/ importable."""
 
 import os
 import sys
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-import jax  # noqa: E402
+from jaxfid.runtime import configure  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+RUNTIME = configure(devices=1)
 
 # the shared independent reference model (tests/reference_loop.py) is imported by name
 sys.path.insert(0, os.path.dirname(__file__))
