@@ -1,4 +1,6 @@
-"""The ``jaxfid`` command line."""
+"""The ``jaxfid`` command line: every subcommand, thin (the work is in
+:mod:`jaxfid.studies` and :mod:`jaxfid.plots`); :func:`jaxfid.runtime.configure` runs
+first."""
 
 from __future__ import annotations
 
@@ -120,79 +122,333 @@ def cmd_simulate(args) -> int:
 def cmd_reproduce(args) -> int:
     from pathlib import Path
 
-    from .plots.figures import nominal_records, table3_figures
-    from .studies.table3 import format_table3, run_table3, write_table3
+    from .studies.engine import memory_note
+    from .studies.table3 import format_table3, nominal_records, reproduce, table3_study, write_nominal_records
 
     out = Path(args.out)
+    study = table3_study(args.seeds, dtype=args.dtype, chunk=args.chunk, duration=args.duration)
     print(f"jaxfid reproduce: Table 3, {args.seeds} seeds per configuration, {args.dtype}; writing to {out}", flush=True)
-    from .config import TABLE3, table3_config
-    from .studies.engine import memory_note
-
-    overrides = {} if args.duration is None else {"duration": float(args.duration)}
-    print(memory_note(len(TABLE3) + 1, args.seeds, table3_config("nominal", **overrides).steps, dtype=args.dtype,
-                      chunk=args.chunk), flush=True)
-    res = run_table3(args.seeds, dtype=args.dtype, chunk=args.chunk, cache_dir=out / ".chunks", overrides=overrides,
-                     progress=_progress("table 3 (14 configurations + independent nominal)"))
-    paths = write_table3(res, out)
+    print(memory_note(len(set(study.configs)) + 1, args.seeds, study.base.steps, dtype=args.dtype, chunk=study.seeds_per_chunk),
+          flush=True)
+    try:
+        res = reproduce(out, study=study, progress=_progress("table 3 (14 configurations + independent nominal)"),
+                        devices=args.devices)
+    except KeyboardInterrupt:
+        print(f"jaxfid reproduce: interrupted; finished chunks are kept in {out / 'chunks'}. "
+              f"Rerun the same command to continue.", file=sys.stderr)
+        return 130
+    paths = res["paths"]
     if not args.no_figures:
-        paths += table3_figures(res, nominal_records(), out / "figures")
+        from .plots.table3 import table3_figures
+
+        paths.append(write_nominal_records(nominal_records(duration=args.duration), out))
+        paths += table3_figures(out, out / "figures")
     print(format_table3(res))
     print(f"wall time {res['timing']['wall_s']:.1f} s")
     for p in paths:
         print(f"wrote {p}")
     return 0
 
+def _quick_sweep(raw: dict, key: str) -> dict:
+    """A built-in sweep cut down for ``figures --quick``: a 4 x 4 delay grid or 3 dvar
+    values, 2 seeds, 8 s runs."""
+    raw = dict(raw)
+    if key == "delays":
+        raw["parameters"] = {k: {"start": 0.0, "stop": 0.15, "step": 0.05} for k in ("del_m", "del_v")}
+    else:
+        raw["parameters"] = {"motion": ["large", "small"], "dvar": [0.0, 0.1, 0.25]}
+    raw["seeds"] = 2
+    raw["base"] = {"base": "1", "duration": 8.0}
+    raw["outputs"] = {}
+    raw["run"] = {}
+    return raw
+
 
 def cmd_figures(args) -> int:
-    from .plots.figures import make_all
+    """Run the studies the figures need (resumable, in ``--results``), then draw them."""
+    import tempfile
+    from pathlib import Path
 
-    paths = make_all(args.out, seeds=args.seeds, quick=args.quick, progress=_progress("figures"))
+    from .plots.remnant import remnant_figures
+    from .plots.sweep import plot_study
+    from .plots.table3 import table3_figures
+    from .studies.remnant_figures import remnant_figure_data
+    from .studies.study import builtin_study, resolve_study, run_study
+    from .studies.table3 import nominal_records, reproduce, table3_study, write_nominal_records
+
+    out = Path(args.out if args.out is not None else ("results/figures_quick" if args.quick else "figures"))
+    tmp = tempfile.TemporaryDirectory() if args.quick and args.results is None else None
+    res_dir = Path(tmp.name if tmp else (args.results or "results"))
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    seeds = 2 if args.quick else args.seeds
+    duration = 8.0 if args.quick else None
+    paths = []
+    t3 = res_dir / ("table3_quick" if args.quick else f"table3_figures_{seeds}")
+    reproduce(t3, study=table3_study(max(2, seeds), duration=duration), progress=_progress("table 3"))
+    write_nominal_records(nominal_records(duration=duration), t3)
+    paths += table3_figures(t3, out)
+    rd = res_dir / "remnant_figures"
+    remnant_figure_data(rd, quick=args.quick, **({} if args.remnant_seeds is None else {"seeds": args.remnant_seeds}))
+    paths += remnant_figures(rd, out)
+    for key, run_name, fname in (("delays", "sweep_delm_delv", "fig_sweep_delm_delv.png"),
+                                 ("dvar", "sweep_dvar", "fig_sweep_dvar.png")):
+        raw = builtin_study(key)
+        if args.quick:
+            raw = _quick_sweep(raw, key)
+        sd = res_dir / (run_name + ("_quick" if args.quick else ""))
+        run_study(resolve_study(raw, where=f"built-in study {key!r}"), sd, log=log)
+        title = f"{raw['name']} (quick: 2 seeds, 8 s runs)" if args.quick else None
+        paths.append(plot_study(sd, out=out / fname, title=title))
+    if tmp:
+        tmp.cleanup()
     for p in paths:
         print(f"wrote {p}")
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from pathlib import Path
+
+    from .studies.study import run_study
+
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    try:
+        res = run_study(args.study, args.out, log=log, devices=args.devices)
+    except KeyboardInterrupt:
+        print(f"jaxfid sweep: interrupted; finished chunks are kept in {Path(args.out) / 'chunks'}. "
+              f"Rerun the same command to continue.", file=sys.stderr)
+        return 130
+    for p in res["paths"]:
+        print(f"wrote {p}")
+    rows = res["rows"]
+    if rows:
+        n_st = sum(r["status"] == "stable" for r in rows)
+        print(f"{len(rows)} grid points: {n_st} stable, {len(rows) - n_st} unstable; "
+              f"{res['chunks'][0]} chunks computed, {res['chunks'][1]} reused; wall {res['timing']['wall_s']:.1f} s")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plots.sweep import plot_study
+    from .studies.study import mirror_comparison, read_results
+
+    fix = {}
+    for item in args.fix or []:
+        if "=" not in item:
+            raise ValueError(f"plot: --fix expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            fix[k] = float(v)
+        except ValueError:
+            fix[k] = v
+    p = plot_study(args.dir, x=args.x, y=args.y, metric=args.metric, out=args.out, fix=fix)
+    print(f"wrote {p}")
+    study, rows = read_results(args.dir)
+    if {"del_m", "del_v"} <= set(study.names):
+        mc = mirror_comparison(rows)
+        if mc["pairs"]:
+            print(f"visual leading motion vs its mirror (del_m <-> del_v), {mc['pairs']} pairs: visual-lead better "
+                  f"in {mc['visual_lead_better']}, motion-lead better in {mc['motion_lead_better']}, both unstable "
+                  f"in {mc['both_unstable']}; only the visual-lead side stable in {mc['only_visual_lead_stable']}, "
+                  f"only the motion-lead side in {mc['only_motion_lead_stable']}; mean metric gain over "
+                  f"{mc['stable_pairs']} pairs stable on both sides (motion-lead minus visual-lead): ensemble "
+                  f"metric {mc['mean_metric_gain']:+.3f}, per-record metric_mean {mc['mean_metric_mean_gain']:+.3f}")
+    return 0
+
+
+# -- remnant and calibration ----------------------------------------------------------------
+def _task_from_args(args, **extra):
+    from .studies.remnant import RemnantTask
+
+    kw = dict(plant=args.plant, nperseg=args.nperseg, segments=args.segments)
+    if getattr(args, "w_f", None) is not None:
+        kw["w_f"] = args.w_f
+    kw.update(extra)
+    return RemnantTask(**kw)
+
+
+def cmd_remnant(args) -> int:
+    """``jaxfid remnant``: write DIR/remnant_psd.csv in the reference format."""
+    import pathlib
+
+    from .studies.calibrate import seed_range, write_reference
+    from .studies.remnant import RemnantModel, check_positive
+
+    dvar = check_positive("--dvar", args.dvar)
+    task = _task_from_args(args, dvar=dvar)
+    seeds = seed_range(args.seeds, args.seed_start)
+    model = RemnantModel(task)
+    omega, db = model.psd_db(seeds)
+    k = (omega > 0) & (omega <= task.omega_max)
+    out = pathlib.Path(args.out)
+    path = write_reference(
+        out / "remnant_psd.csv", omega[k], db[k],
+        [f"remnant reference made by jaxfid remnant: plant {task.plant}, dvar = {dvar:g}, w_f = {task.w_f:g} rad/s, "
+         f"ts = {task.ts:g} s, tau0 = {task.tau0:g} s, K_e = {model.design['K_e']:.6g}, Y_PF = {model.design['Y_PF']}",
+         f"Welch: nperseg = {task.nperseg} steps of dt = {task.dt:g} s, {task.segments} half-overlapping segments per seed, "
+         f"{seeds.size} seeds averaged"],
+        seeds=(int(seeds[0]), int(seeds.size)))
+    print(f"wrote {path} ({int(k.sum())} frequencies, plant {task.plant}, dvar {dvar:g}, seeds {seeds[0]}..{seeds[-1]}; "
+          f"K_e = {model.design['K_e']:.5g}, Y_PF = {model.design['Y_PF']})")
+    return 0
+
+
+def _calibrate_command_line(args) -> str:
+    from .studies.remnant import SEED_OFFSET_CALIBRATION, RemnantTask
+
+    parts = ["jaxfid calibrate", f"--plant '{args.plant}'", f"--reference {args.reference}", f"--out {args.out}",
+             f"--band {args.band[0]:g} {args.band[1]:g}", f"--seeds {args.seeds}", f"--iterations {args.iterations}",
+             f"--dvar0 {args.dvar0:g}"]
+    if args.fit_filter:
+        parts.append("--fit-filter")
+    if args.w_f is not None:
+        parts.append(f"--w-f {args.w_f:g}")
+    if args.seed_start != SEED_OFFSET_CALIBRATION:
+        parts.append(f"--seed-start {args.seed_start}")
+    if args.optimizer != "lbfgs":
+        parts.append(f"--optimizer {args.optimizer} --lr {args.lr:g}")
+    if args.nperseg != RemnantTask.nperseg or args.segments != RemnantTask.segments:
+        parts.append(f"--nperseg {args.nperseg} --segments {args.segments}")
+    return " ".join(parts)
+
+
+def cmd_calibrate(args) -> int:
+    """``jaxfid calibrate``: fit dvar (and w_f) to a reference; write calibration.json,
+    calibration_psd.npz and calibration.png."""
+    import pathlib
+
+    from .plots.calibration import plot_calibration
+    from .studies.calibrate import SHIPPED, calibrate, calibration_psds, resolve_reference
+    from .studies.remnant import RemnantModel
+    from .studies.store import write_npz, write_text
+
+    ref = resolve_reference(args.reference)
+    task = _task_from_args(args)
+    model = RemnantModel(task)
+    print(f"plant {task.plant}: K_e = {model.design['K_e']:.6g}, Y_PF = {model.design['Y_PF']} "
+          f"(crossover {model.design['crossover_rad_s']:.4g} rad/s, PM {model.design['phase_margin_deg']:.4g} deg)")
+
+    def progress(it, loss, dv, wf):
+        msg = f"iter {it:3d}/{args.iterations}  loss {loss:9.4f} dB^2  dvar {dv:.5g}"
+        if args.fit_filter:
+            msg += f"  w_f {wf:.5g} rad/s"
+        print(msg, flush=True)
+
+    res = calibrate(model, ref, band=tuple(args.band), seeds=args.seeds, seed_start=args.seed_start,
+                    iterations=args.iterations, dvar0=args.dvar0, w_f0=args.w_f, fit_filter=args.fit_filter,
+                    optimizer=args.optimizer, learning_rate=args.lr, progress=progress)
+    res["reference"] = args.reference if str(args.reference) in SHIPPED else ref.source
+    res["reference_file"] = ref.source
+    res["command"] = _calibrate_command_line(args)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "calibration.json", json.dumps(res, indent=1))
+    psds = calibration_psds(model, ref, res)
+    write_npz(out / "calibration_psd.npz", psds)
+    png = plot_calibration(out / "calibration.png", psds, res, plant=task.plant)
+    w = f", w_f = {res['w_f']:.5g} rad/s" if args.fit_filter else ""
+    print(f"dvar = {res['dvar']:.5g}{w}, loss {res['loss_initial']:.4g} -> {res['loss']:.4g} dB^2; "
+          f"wrote {out / 'calibration.json'} and {png}")
+    return 0
+
+
+# -- parser ---------------------------------------------------------------------------------
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows every default."""
+
+
+def _remnant_common(p):
+    from .studies.remnant import RemnantTask
+
+    p.add_argument("--plant", required=True, help="controlled element, e.g. '1/(0)', '1/(0)^2' or '1/s^2'")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--nperseg", type=int, default=RemnantTask.nperseg, help="Welch segment in steps of dt [R]")
+    p.add_argument("--segments", type=int, default=RemnantTask.segments,
+                   help="half-overlapping Welch segments per seed [R]")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="jaxfid", description=__doc__)
+    from . import __version__
+    from .studies.calibrate import DEFAULT_BAND, OPTIMIZERS, SHIPPED
+    from .studies.remnant import SEED_OFFSET_CALIBRATION
+    from .studies.table3 import DEFAULT_SEEDS
+
+    ap = argparse.ArgumentParser(prog="jaxfid", description=__doc__, formatter_class=_Help)
+    ap.add_argument("--version", action="version", version=f"jaxfid {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("loops", help="pilot-loop design report (K_PF, crossovers, margins, stability)")
+    add = lambda name, help: sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+    p = add("loops", "pilot-loop design report (K_PF, crossovers, margins, stability)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--heave-yfs", choices=("first_order", "literal"), default="first_order",
                    help="reading of Table 2's heave force-feel entry [R]")
     p.add_argument("--del-m", type=float, default=0.0, help="motion delay del_m, s")
     p.add_argument("--del-v", type=float, default=0.0, help="visual delay del_v, s")
     p.set_defaults(func=cmd_loops)
-    p = sub.add_parser("simulate", help="simulate one configuration over a seed ensemble")
+    p = add("simulate", "simulate one configuration over a seed ensemble")
     p.add_argument("--config", required=True, help="Table 3 name (nominal, 1..13) or a TOML file")
-    p.add_argument("--seeds", type=int, default=8)
-    p.add_argument("--out", required=True)
+    p.add_argument("--seeds", type=int, default=8, help="seeds 0..N-1")
+    p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-noise", action="store_true", help="keep the holds, set dvar to 0")
     p.add_argument("--no-cues", action="store_true", help="remove the visual cue models entirely")
     p.add_argument("--records", action="store_true", help="also write records.npz (full time histories)")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--devices", type=int, default=None, help="shard seeds over N host devices (default: one per core)")
+    p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
     p.set_defaults(func=cmd_simulate)
-    from .studies.table3 import DEFAULT_SEEDS
-
-    p = sub.add_parser("reproduce", help="Table 3 reproduction (the main job)")
-    p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help=f"seeds per configuration (default {DEFAULT_SEEDS})")
-    p.add_argument("--out", default="results/table3")
+    p = add("reproduce", "Table 3 reproduction (the main job)")
+    p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per configuration")
+    p.add_argument("--out", default="results/table3", help="output directory (rerun with the same one to continue)")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--chunk", type=int, default=None, help="seeds per chunk (checkpointed in OUT/.chunks)")
+    p.add_argument("--chunk", type=int, default=None, help="seeds per chunk (default: the memory budget's)")
     p.add_argument("--duration", type=float, default=None,
                    help="run length, s, for every configuration (default: SimConfig's, 60 s after the lead-in)")
-    p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--devices", type=int, default=None, help="shard seeds over N host devices (default: one per core)")
+    p.add_argument("--no-figures", action="store_true", help="skip Figs. 12-20")
+    p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
     p.set_defaults(func=cmd_reproduce)
-    p = sub.add_parser("figures", help="regenerate every figure of the project")
-    p.add_argument("--out", default="figures")
-    p.add_argument("--seeds", type=int, default=32)
-    p.add_argument("--quick", action="store_true", help="small seed counts (CI smoke test)")
+    p = add("figures", "run the studies every figure needs (resumable), then draw them")
+    p.add_argument("--out", default=None, help="figure folder (default: figures; with --quick results/figures_quick)")
+    p.add_argument("--results", default=None, help="where the studies' results go (default: results; "
+                                                   "with --quick a temporary folder)")
+    p.add_argument("--seeds", type=int, default=32, help="seeds per Table 3 configuration")
+    p.add_argument("--remnant-seeds", type=int, default=None, help="seeds per remnant PSD (default 16)")
+    p.add_argument("--quick", action="store_true", help="2 seeds, 8 s runs, no calibration (CI smoke test)")
+    p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
     p.set_defaults(func=cmd_figures)
-    from .studies.calibrate import register_cli as _register_calibrate
-    _register_calibrate(sub)
-    from .studies.sweep import register_cli as _register_sweep
-    _register_sweep(sub)
+    p = add("sweep", "run (or continue) a study: a grid of configurations x seeds in resumable chunks (docs/sweeps.md)")
+    p.add_argument("study", help="study file (TOML) or a built-in study's name (table3, delays, dvar)")
+    p.add_argument("--out", required=True, help="output directory (rerun with the same one to continue)")
+    p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
+    p.set_defaults(func=cmd_sweep)
+    p = add("plot", "map (two parameters) or line (one) of a finished study")
+    p.add_argument("dir", help="a study's output directory")
+    p.add_argument("--x", default=None, help="parameter on the x axis (default: the first swept)")
+    p.add_argument("--y", default=None, help="parameter on the y axis (default: the second swept)")
+    p.add_argument("--metric", choices=("both", "metric", "metric_mean"), default="both")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="value of a further swept parameter")
+    p.add_argument("--out", default=None, help="PNG path (default DIR/map.png or DIR/line.png)")
+    p.set_defaults(func=cmd_plot)
+    p = add("calibrate", "fit the cue model's dvar (and w_f) to a remnant spectrum")
+    _remnant_common(p)
+    p.add_argument("--reference", required=True,
+                   help=f"shipped reference {sorted(SHIPPED)} or a CSV file omega_rad_s,psd_db")
+    p.add_argument("--fit-filter", action="store_true", help="also fit log(w_f), the cue filter break frequency")
+    p.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"), default=list(DEFAULT_BAND),
+                   help="fitted band, rad/s")
+    p.add_argument("--seeds", type=int, default=16, help="number of calibration seeds")
+    p.add_argument("--seed-start", type=int, default=SEED_OFFSET_CALIBRATION,
+                   help="first calibration seed (disjoint from reference seeds)")
+    p.add_argument("--iterations", type=int, default=20, help="most optimizer iterations (L-BFGS stops when converged)")
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default="lbfgs", help="optax optimizer")
+    p.add_argument("--dvar0", type=float, default=1.0, help="start value of dvar")
+    p.add_argument("--w-f", type=float, default=None, help="(start) cue filter break frequency, rad/s (None: 10)")
+    p.add_argument("--lr", type=float, default=0.05, help="Adam learning rate on the log parameters (--optimizer adam)")
+    p.set_defaults(func=cmd_calibrate)
+    p = add("remnant", "normalised effective-remnant PSD as a reference CSV")
+    _remnant_common(p)
+    p.add_argument("--dvar", type=float, required=True, help="cue noise variance dvar (> 0)")
+    p.add_argument("--seeds", type=int, default=16, help="number of seeds")
+    p.add_argument("--seed-start", type=int, default=0, help="first seed")
+    p.add_argument("--w-f", type=float, default=None, help="cue filter break frequency, rad/s (None: 10)")
+    p.set_defaults(func=cmd_remnant)
     return ap
 
 

@@ -41,11 +41,11 @@ from .remnant import (SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask, _psd_d
 __all__ = [
     "Reference", "SHIPPED", "DATA_DIR", "read_reference", "write_reference", "resolve_reference",
     "parametric_reference", "calibrate", "make_loss", "loss_and_grad_fn", "loss_args", "check_band",
-    "register_cli", "plot_calibration", "lbfgs_step_fn", "OPTIMIZERS",
+    "calibration_psds", "lbfgs_step_fn", "OPTIMIZERS", "SEED_OFFSET_CALIBRATION", "check_positive", "seed_range",
     "DEFAULT_BAND", "FIRST_ORDER_K2", "FIRST_ORDER_T", "LEVISON_RHO",
 ]
 
-DATA_DIR = pathlib.Path(__file__).parent / "data"
+DATA_DIR = pathlib.Path(__file__).resolve().parents[1] / "data"
 SHIPPED = {
     "levison1969_flat": DATA_DIR / "remnant_levison1969_flat.csv",
     "first_order": DATA_DIR / "remnant_first_order.csv",
@@ -265,7 +265,8 @@ def loss_args(model: RemnantModel, reference: Reference, band, seed_arr):
     return (lo, hi), int(sel.sum()), args
 
 
-def _seeds(count: int, start: int) -> np.ndarray:
+def seed_range(count: int, start: int) -> np.ndarray:
+    """Seeds ``start .. start + count - 1`` (count >= 1)."""
     count = int(count)
     if count < 1:
         raise ValueError(f"seeds must be >= 1, got {count}")
@@ -356,7 +357,7 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
     iterations = int(iterations)
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
-    seed_arr = _seeds(seeds, seed_start)
+    seed_arr = seed_range(seeds, seed_start)
     if reference.seeds is not None:
         rs, rn = reference.seeds
         if seed_arr[0] < rs + rn and rs < seed_arr[-1] + 1:
@@ -427,154 +428,14 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
     return out
 
 
-# -- figures ------------------------------------------------------------------------------
-def plot_calibration(path, model: RemnantModel, reference: Reference, result: dict) -> pathlib.Path:
-    """Model PSD before and after the calibration against the reference (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+# -- what the calibration figure draws ------------------------------------------------------
+def calibration_psds(model: RemnantModel, reference: Reference, result: dict) -> dict:
+    """The model's PSD before and after a calibration (on its seeds), with the reference:
+    the arrays :func:`jaxfid.plots.calibration.plot_calibration` draws."""
     seeds = np.arange(result["seeds"]["start"], result["seeds"]["start"] + result["seeds"]["count"])
     w0 = result.get("w_f0", result.get("w_f_fixed"))
     w1 = result.get("w_f", w0)
     om, db0 = model.psd_db(seeds, dvar=result["dvar0"], w_f=w0)
     _, db1 = model.psd_db(seeds, dvar=result["dvar"], w_f=w1)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    k = (om > 0) & (om <= max(reference.omega[-1], 30.0))
-    ax.semilogx(reference.omega, reference.psd_db, "k-", lw=2, label=f"reference: {pathlib.Path(reference.source).name}")
-    ax.semilogx(om[k], db0[k], color="tab:gray", lw=0.8, label=f"model before (dvar = {result['dvar0']:.3g})")
-    lab = f"model after (dvar = {result['dvar']:.3g}" + (f", w_f = {w1:.3g}" if result.get("fit_filter") else "") + ")"
-    ax.semilogx(om[k], db1[k], color="tab:red", lw=0.9, label=lab)
-    ax.axvspan(*result["band"], color="tab:blue", alpha=0.07, label="calibration band")
-    ax.set_xlabel("omega (rad/s)")
-    ax.set_ylabel("PSD of n_eff / mean(e^2)  (dB, one-sided per rad/s)")
-    ax.set_title(f"Calibration, plant {model.task.plant}: loss {result['loss_initial']:.3g} -> {result['loss']:.3g} dB^2")
-    ax.set_xlim(om[1], om[k][-1])
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-# -- command line -----------------------------------------------------------------------------
-def _task_from_args(args, **extra) -> RemnantTask:
-    kw = dict(plant=args.plant, nperseg=args.nperseg, segments=args.segments)
-    if getattr(args, "w_f", None) is not None:
-        kw["w_f"] = args.w_f
-    kw.update(extra)
-    return RemnantTask(**kw)
-
-
-def cmd_remnant(args) -> int:
-    """``jaxfid remnant``: write DIR/remnant_psd.csv in the reference format."""
-    from .remnant import RemnantModel
-
-    dvar = check_positive("--dvar", args.dvar)
-    task = _task_from_args(args, dvar=dvar)
-    seeds = _seeds(args.seeds, args.seed_start)
-    model = RemnantModel(task)
-    omega, db = model.psd_db(seeds)
-    k = (omega > 0) & (omega <= task.omega_max)
-    out = pathlib.Path(args.out)
-    path = write_reference(
-        out / "remnant_psd.csv", omega[k], db[k],
-        [f"remnant reference made by jaxfid remnant: plant {task.plant}, dvar = {dvar:g}, w_f = {task.w_f:g} rad/s, "
-         f"ts = {task.ts:g} s, tau0 = {task.tau0:g} s, K_e = {model.design['K_e']:.6g}, Y_PF = {model.design['Y_PF']}",
-         f"Welch: nperseg = {task.nperseg} steps of dt = {task.dt:g} s, {task.segments} half-overlapping segments per seed, "
-         f"{seeds.size} seeds averaged"],
-        seeds=(int(seeds[0]), int(seeds.size)))
-    print(f"wrote {path} ({int(k.sum())} frequencies, plant {task.plant}, dvar {dvar:g}, seeds {seeds[0]}..{seeds[-1]}; "
-          f"K_e = {model.design['K_e']:.5g}, Y_PF = {model.design['Y_PF']})")
-    return 0
-
-
-def _command_line(args) -> str:
-    parts = ["jaxfid calibrate", f"--plant '{args.plant}'", f"--reference {args.reference}", f"--out {args.out}",
-             f"--band {args.band[0]:g} {args.band[1]:g}", f"--seeds {args.seeds}", f"--iterations {args.iterations}",
-             f"--dvar0 {args.dvar0:g}"]
-    if args.fit_filter:
-        parts.append("--fit-filter")
-    if args.w_f is not None:
-        parts.append(f"--w-f {args.w_f:g}")
-    if args.seed_start != SEED_OFFSET_CALIBRATION:
-        parts.append(f"--seed-start {args.seed_start}")
-    if args.optimizer != "lbfgs":
-        parts.append(f"--optimizer {args.optimizer} --lr {args.lr:g}")
-    if args.nperseg != RemnantTask.nperseg or args.segments != RemnantTask.segments:
-        parts.append(f"--nperseg {args.nperseg} --segments {args.segments}")
-    return " ".join(parts)
-
-
-def cmd_calibrate(args) -> int:
-    """``jaxfid calibrate``: fit dvar (and w_f) to a reference; write calibration.json + PNG."""
-    from .remnant import RemnantModel
-
-    ref = resolve_reference(args.reference)
-    task = _task_from_args(args)
-    model = RemnantModel(task)
-    print(f"plant {task.plant}: K_e = {model.design['K_e']:.6g}, Y_PF = {model.design['Y_PF']} "
-          f"(crossover {model.design['crossover_rad_s']:.4g} rad/s, PM {model.design['phase_margin_deg']:.4g} deg)")
-
-    def progress(it, loss, dv, wf):
-        msg = f"iter {it:3d}/{args.iterations}  loss {loss:9.4f} dB^2  dvar {dv:.5g}"
-        if args.fit_filter:
-            msg += f"  w_f {wf:.5g} rad/s"
-        print(msg, flush=True)
-
-    res = calibrate(model, ref, band=tuple(args.band), seeds=args.seeds, seed_start=args.seed_start,
-                    iterations=args.iterations, dvar0=args.dvar0, w_f0=args.w_f, fit_filter=args.fit_filter,
-                    optimizer=args.optimizer, learning_rate=args.lr, progress=progress)
-    res["reference"] = args.reference if str(args.reference) in SHIPPED else ref.source
-    res["reference_file"] = ref.source
-    res["command"] = _command_line(args)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "calibration.json").write_text(json.dumps(res, indent=1))
-    png = plot_calibration(out / "calibration.png", model, ref, res)
-    w = f", w_f = {res['w_f']:.5g} rad/s" if args.fit_filter else ""
-    print(f"dvar = {res['dvar']:.5g}{w}, loss {res['loss_initial']:.4g} -> {res['loss']:.4g} dB^2; "
-          f"wrote {out / 'calibration.json'} and {png}")
-    return 0
-
-
-def _common(p):
-    p.add_argument("--plant", required=True, help="controlled element, e.g. '1/(0)', '1/(0)^2' or '1/s^2'")
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--nperseg", type=int, default=RemnantTask.nperseg,
-                   help="Welch segment in steps of dt (default 8192 = 40.96 s) [R]")
-    p.add_argument("--segments", type=int, default=RemnantTask.segments,
-                   help="half-overlapping Welch segments per seed (default 7) [R]")
-
-
-def register_cli(subparsers) -> None:
-    """Add the ``calibrate`` and ``remnant`` subcommands to ``jaxfid``'s parser."""
-    p = subparsers.add_parser("calibrate", help="fit the cue model's dvar (and w_f) to a remnant spectrum")
-    _common(p)
-    p.add_argument("--reference", required=True,
-                   help=f"shipped reference {sorted(SHIPPED)} or a CSV file omega_rad_s,psd_db")
-    p.add_argument("--fit-filter", action="store_true", help="also fit log(w_f), the cue filter break frequency")
-    p.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"), default=list(DEFAULT_BAND),
-                   help="fitted band, rad/s (default 0.3 10)")
-    p.add_argument("--seeds", type=int, default=16, help="number of calibration seeds (default 16)")
-    p.add_argument("--seed-start", type=int, default=SEED_OFFSET_CALIBRATION,
-                   help="first calibration seed (default 1000000, disjoint from reference seeds)")
-    p.add_argument("--iterations", type=int, default=20,
-                   help="most optimizer iterations (default 20; L-BFGS stops when converged)")
-    p.add_argument("--optimizer", choices=OPTIMIZERS, default="lbfgs", help="optax optimizer (default lbfgs)")
-    p.add_argument("--dvar0", type=float, default=1.0, help="start value of dvar (default 1.0)")
-    p.add_argument("--w-f", type=float, default=None, help="(start) cue filter break frequency, rad/s (default 10)")
-    p.add_argument("--lr", type=float, default=0.05,
-                   help="Adam learning rate on the log parameters (only with --optimizer adam)")
-    p.set_defaults(func=cmd_calibrate)
-
-    p = subparsers.add_parser("remnant", help="normalised effective-remnant PSD as a reference CSV")
-    _common(p)
-    p.add_argument("--dvar", type=float, required=True, help="cue noise variance dvar (> 0)")
-    p.add_argument("--seeds", type=int, default=16, help="number of seeds (default 16)")
-    p.add_argument("--seed-start", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--w-f", type=float, default=None, help="cue filter break frequency, rad/s (default 10)")
-    p.set_defaults(func=cmd_remnant)
+    return {"omega": om, "psd_db_before": db0, "psd_db_after": db1, "reference_omega": reference.omega,
+            "reference_psd_db": reference.psd_db}

@@ -1,193 +1,152 @@
-"""The Table 3 reproduction: jaxfid's main job (SPEC 8-9).
+"""The Table 3 reproduction, jaxfid's main job (SPEC 8-9): a built-in study plus the
+paper's columns.
 
-Runs the nominal configuration and configurations 1-13 on seeds ``0..N-1`` (common random
-numbers), plus an independent nominal ensemble on seeds ``10**6 ..`` for the per-record
-metric and the noise floors, all in one compiled, vmapped rollout; computes both metric
-versions, both stability verdicts and the combined status; writes ``table3.csv``,
-``table3.json`` (with the run's settings and versions) and ``table3_hqsf.npz``.
+The study is ``jaxfid/data/studies/table3.toml``: the nominal and configurations 1-13 as
+Table 3 presets (the parameter ``config``) on seeds ``0..N-1`` (common random numbers),
+with the nominal's independent ensemble on seeds ``10**6 ..`` for the per-record metric
+and the noise floors.  :func:`reproduce` runs it through the study engine
+(:func:`jaxfid.studies.study.run_study`: resumable chunks in ``OUT/chunks``), then writes
+``table3.csv`` (the configuration columns, every summary column, the paper's metric and
+status), ``table3.json`` (with the run's settings and versions), ``table3_hqsf.npz`` and
+``nominal_records.npz`` (the nominal time histories Figs. 12-14 draw).
 """
 
 from __future__ import annotations
 
-import csv
-import json
-import platform
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ..config import PAPER_METRIC, TABLE3, config_to_dict, table3_config
-from ..estimate.metric import BAND, bootstrap_ci, ensemble_metric, per_record_metric
-from ..estimate.stability import combined_status, linear_verdict, simulated_verdict
+from ..config import METRIC_OMEGA, PAPER_METRIC, config_to_dict
+from ..estimate.summary import SUMMARY_KEYS
+from .store import cell, csv_text, versions, write_json, write_npz, write_text
+from .study import NOMINAL_B_OFFSET, as_study, builtin_study, resolve_study, run_study
 
-__all__ = ["COLUMNS", "SUMMARY_KEYS", "summarize_configs", "run_table3", "write_table3", "format_table3", "DEFAULT_SEEDS", "NOMINAL_B_OFFSET", "versions"]
+__all__ = ["COLUMNS", "DEFAULT_SEEDS", "NOMINAL_B_OFFSET", "table3_study", "reproduce", "write_table3",
+           "format_table3", "nominal_records", "write_nominal_records"]
 
 DEFAULT_SEEDS = 128
-NOMINAL_B_OFFSET = 10**6  #: seeds of the independent nominal ensemble start here
+#: the columns of ``table3.csv``; columns other issues add are appended after these
 COLUMNS = ("config,motion,dvar_pos,dvar_rate,ts,del_m,del_v,status,metric,metric_roll,metric_heave,metric_mean,"
            "metric_ci_low,metric_ci_high,noise_floor,noise_floor_mean,unstable_fraction,linear_stable,seeds,"
            "paper_metric,paper_status").split(",")
 
 
-def versions() -> dict:
-    import control
-    import jax
-    import scipy
-
-    from .. import __version__
-
-    return {"jaxfid": __version__, "python": sys.version.split()[0], "jax": jax.__version__, "numpy": np.__version__,
-            "scipy": scipy.__version__, "control": control.__version__, "platform": platform.platform(),
-            "jax_backend": jax.default_backend()}
-
-
-#: Keys of one configuration's summary (:func:`summarize_configs`), in table order.
-SUMMARY_KEYS = ("status", "unstable_fraction", "linear_stable", "linear_spectral_radius", "linear_growth_per_s",
-                "seeds", "noise_floor", "noise_floor_mean", "rms_error_y_ft", "rms_error_h_ft", "metric",
-                "metric_roll", "metric_heave", "metric_mean", "metric_ci_low", "metric_ci_high")
-
-
-def summarize_configs(result, indices, nominal_index: int, nominal_B_index: int, band=BAND, *,
-                      linear=None) -> list[tuple[dict, np.ndarray | None]]:
-    """Status, stability and both metric versions of configurations of one rollout (SPEC 8).
-
-    Parameters
-    ----------
-    result : RolloutResult or any object with ``configs``, ``omega``, ``C``, ``U``,
-        ``alive``, ``env``, ``rms_err`` (leading axes config, seed) and, unless ``linear``
-        is given, ``models``.
-    indices : iterable of int
-        The configurations to summarise (indices into ``result``).
-    nominal_index, nominal_B_index : int
-        The nominal ensemble (same seeds as the configurations: ``metric``) and the
-        independent nominal ensemble (disjoint seeds: ``metric_mean`` and the noise floors).
-    band : (float, float)
-        Metric frequency range, rad/s.
-    linear : sequence of dict, optional
-        Precomputed :func:`linear_verdict` per entry of ``result`` (``None`` entries are
-        computed from ``result.models``).
-
-    Returns
-    -------
-    list of (summary, hqsf)
-        ``summary`` has the keys ``SUMMARY_KEYS``; ``hqsf`` is the configuration's
-        ensemble HQSF (2, n_omega) when it is stable, else None.  Unstable configurations
-        have empty (None) metric cells.
-    """
-    r = result
-    om = r.omega
-    i0, iB = nominal_index, nominal_B_index
-    pr_floor = per_record_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band)
-    floor = ensemble_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band)["metric"]
-    out = []
-    for i in indices:
-        cfg = r.configs[i]
-        lin = linear[i] if linear is not None and linear[i] is not None else linear_verdict(r.models[i])
-        sv = simulated_verdict(r.alive[i], r.env[i], cfg)
-        ok = r.alive[i] & ~sv["diverged"]
-        status = combined_status(lin["stable"], sv["unstable_fraction"])
-        row = {
-            "status": status, "unstable_fraction": sv["unstable_fraction"], "linear_stable": lin["stable"],
-            "linear_spectral_radius": lin["spectral_radius"], "linear_growth_per_s": lin["growth_per_s"],
-            "seeds": int(r.C[i].shape[0]), "noise_floor": floor, "noise_floor_mean": float(np.nanmean(pr_floor)),
-            "rms_error_y_ft": float(np.mean(r.rms_err[i, ok, 0])) if ok.any() else None,
-            "rms_error_h_ft": float(np.mean(r.rms_err[i, ok, 1])) if ok.any() else None,
-        }
-        h = None
-        if status == "stable" and ok.sum() >= 2:
-            em = ensemble_metric(r.C[i], r.U[i], ok, r.C[i0], r.U[i0], r.alive[i0], om, band)
-            pr = per_record_metric(r.C[i], r.U[i], ok, r.C[iB], r.U[iB], r.alive[iB], om, band)
-            lo, hi = bootstrap_ci(pr)
-            row.update(metric=em["metric"], metric_roll=em["metric_roll"], metric_heave=em["metric_heave"],
-                       metric_mean=float(np.nanmean(pr)), metric_ci_low=lo, metric_ci_high=hi)
-            h = em["hqsf"]
-        else:
-            row.update(metric=None, metric_roll=None, metric_heave=None, metric_mean=None, metric_ci_low=None,
-                       metric_ci_high=None)
-        out.append(({k: row[k] for k in SUMMARY_KEYS}, h))
-    return out
+def table3_study(seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", chunk: int | None = None,
+                 duration: float | None = None, seed0: int = 0, overrides: dict | None = None):
+    """The built-in Table 3 study with the given seeds and run settings."""
+    if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 2:
+        raise ValueError(f"seeds must be an integer >= 2 (bootstrap interval, ensemble estimate), got {seeds!r}")
+    raw = builtin_study("table3")
+    base = {"base": raw["base"], **(overrides or {})}
+    if duration is not None:
+        base["duration"] = float(duration)
+    raw["base"] = base
+    raw["seeds"] = {"count": int(seeds), "start": int(seed0)}
+    raw["run"] = {"dtype": dtype, **({} if chunk is None else {"seeds_per_chunk": int(chunk)})}
+    if chunk is not None and (isinstance(chunk, bool) or chunk < 1):
+        raise ValueError(f"chunk must be an integer >= 1 seed, got {chunk!r}")
+    return resolve_study(raw, where="table3")
 
 
-def run_table3(n_seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", band=BAND, chunk: int | None = None,
-               cache_dir=None, progress=None, overrides: dict | None = None, seed0: int = 0) -> dict:
-    """Simulate Table 3 and compute every column (see module docstring)."""
-    from .engine import simulate
-
-    if n_seeds < 2:
-        raise ValueError(f"seeds must be >= 2 (bootstrap interval, ensemble estimate), got {n_seeds}")
-    overrides = dict(overrides or {})
-    names = list(TABLE3)
-    cfgs = [table3_config(n, **overrides) for n in names]
-    nomB = table3_config("nominal", **{**overrides, "name": "nominal_B"})
-    seeds = np.arange(seed0, seed0 + n_seeds)
-    seeds_B = seeds + NOMINAL_B_OFFSET
-    t0 = time.perf_counter()
-    r = simulate(cfgs + [nomB], [seeds] * len(cfgs) + [seeds_B], dtype=dtype, chunk=chunk, progress=progress)
-    wall = time.perf_counter() - t0
-    om = r.omega
-    iB = len(cfgs)
-    summ = summarize_configs(r, range(len(cfgs)), 0, iB, band)
-    rows, hq = [], {}
-    for n, cfg, (s, h) in zip(names, cfgs, summ):
+def _rows(study, summaries) -> list[dict]:
+    names = study.names
+    k = names.index("config")
+    rows = []
+    for pt, cfg, s in zip(study.points, study.configs, summaries):
+        n = pt[k]
         row = {"config": n, "motion": cfg.motion, "dvar_pos": cfg.dvar_pos, "dvar_rate": cfg.dvar_rate, "ts": cfg.ts,
                "del_m": cfg.del_m if cfg.motion != "static" else None, "del_v": cfg.del_v}
-        for k in SUMMARY_KEYS:
-            row[k] = s[k]
-            if k == "seeds":
+        d = s.row()
+        for key in SUMMARY_KEYS:
+            row[key] = d[key]
+            if key == "seeds":
                 row.update(paper_metric=PAPER_METRIC[n], paper_status="unstable" if PAPER_METRIC[n] is None else "stable")
-        if h is not None:
-            hq[n] = h
         rows.append(row)
-    from ..estimate.hqsf import per_record_hqsf
+    return rows
 
-    per_rec = {n: per_record_hqsf(r.C[i], r.U[i]) for i, n in enumerate(names)}
-    return {
-        "rows": rows, "omega": om, "hqsf_ensemble": hq, "per_record_hqsf": per_rec,
-        "per_record_hqsf_nominal_B": per_record_hqsf(r.C[iB], r.U[iB]),
-        "settings": {"seeds": int(n_seeds), "seed0": int(seed0), "nominal_B_seed0": int(seed0 + NOMINAL_B_OFFSET),
-                     "dtype": dtype, "band_rad_s": list(band), "configs": {n: config_to_dict(c) for n, c in zip(names, cfgs)},
-                     "omega_grid": [float(om[0]), float(om[-1]), float(om[1] - om[0])]},
-        "timing": {"wall_s": wall, **r.timing},
-        "versions": versions(),
+
+def reproduce(out_dir, seeds: int = DEFAULT_SEEDS, *, study=None, dtype: str = "float64", chunk: int | None = None,
+              duration: float | None = None, progress=None, log=None, devices: int | None = None) -> dict:
+    """Run Table 3 (resumable in ``out_dir``) and write its files; returns the result
+    (``rows``, ``omega``, the HQSFs, ``settings``, ``timing``, ``versions``, ``paths``)."""
+    study = as_study(study) if study is not None else table3_study(seeds, dtype=dtype, chunk=chunk, duration=duration)
+    if "config" not in study.names:
+        raise ValueError("reproduce: the study must vary 'config' over Table 3 presets")
+    out = Path(out_dir)
+    r = run_study(study, out, progress=progress, log=log, devices=devices)
+    if not r["rows"]:  # a process other than 0: process 0 writes
+        return {"rows": [], "paths": []}
+    om = np.asarray(METRIC_OMEGA)
+    rows = _rows(study, r["summaries"])
+    names = [row["config"] for row in rows]
+    hq = {n: s.hqsf for n, s in zip(names, r["summaries"]) if s.hqsf is not None}
+    res = {
+        "rows": rows, "omega": om, "hqsf_ensemble": hq,
+        "per_record_hqsf": {n: r["hqsf_per_record"][i] for i, n in enumerate(names)},
+        "per_record_hqsf_nominal_B": r["hqsf_per_record_nominal_B"],
+        "settings": {"seeds": int(study.seeds.size), "seed0": int(study.seeds[0]),
+                     "nominal_B_seed0": int(study.seeds[0] + NOMINAL_B_OFFSET), "dtype": study.dtype,
+                     "band_rad_s": list(study.band), "configs": {n: config_to_dict(c) for n, c in zip(names, study.configs)},
+                     "omega_grid": [float(om[0]), float(om[-1]), float(om[1] - om[0])], "study_hash": study.hash},
+        "timing": r["timing"], "versions": versions(),
     }
+    res["analytic"] = analytic_nominal_hqsf(study.configs[names.index("nominal")] if "nominal" in names else study.base, om)
+    res["paths"] = r["paths"] + write_table3(res, out)
+    return res
 
 
-def _cell(v):
-    if v is None:
-        return ""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        if not np.isfinite(v):
-            return ""
-        return f"{v:.6g}"
-    return str(v)
+def analytic_nominal_hqsf(cfg, omega) -> dict:
+    """The nominal's HQSF without the visual model (analytic, delays exact; Figs. 15-16)."""
+    from ..discrete import config_pilot
+    from ..estimate.hqsf import analytic_hqsf
+    from ..model.loop import build_network
+
+    net = build_network(config_pilot(cfg), "perfect")
+    return {axis: analytic_hqsf(net, axis, omega) for axis in ("roll", "heave")}
 
 
 def write_table3(res: dict, out_dir) -> list[Path]:
+    """``table3.csv``, ``table3.json`` and ``table3_hqsf.npz`` of a :func:`reproduce` result."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    p_csv = out / "table3.csv"
-    with open(p_csv, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(COLUMNS)
-        for row in res["rows"]:
-            w.writerow([_cell(row.get(c)) for c in COLUMNS])
-    p_json = out / "table3.json"
-    clean = lambda v: None if isinstance(v, float) and not np.isfinite(v) else v
-    doc = {"rows": [{k: clean(v) for k, v in row.items()} for row in res["rows"]], "settings": res["settings"],
-           "timing": res["timing"], "versions": res["versions"], "columns": COLUMNS}
-    p_json.write_text(json.dumps(doc, indent=1, default=float))
-    p_npz = out / "table3_hqsf.npz"
-    arrays = {"omega": res["omega"], "per_record_nominal_B": res["per_record_hqsf_nominal_B"]}
+    p_csv = write_text(out / "table3.csv", csv_text(COLUMNS, [[cell(row.get(c)) for c in COLUMNS] for row in res["rows"]],
+                                                    lineterminator="\r\n"))
+    doc = {"rows": res["rows"], "settings": res["settings"], "timing": res["timing"], "versions": res["versions"],
+           "columns": COLUMNS}
+    p_json = write_json(out / "table3.json", doc)
+    arrays = {"omega": res["omega"]}
+    if res.get("per_record_hqsf_nominal_B") is not None:
+        arrays["per_record_nominal_B"] = res["per_record_hqsf_nominal_B"]
     for n, h in res["hqsf_ensemble"].items():
         arrays[f"ensemble_{n}"] = h
     for n, h in res["per_record_hqsf"].items():
         arrays[f"per_record_{n}"] = h
-    np.savez(p_npz, **arrays)
+    for axis, h in res.get("analytic", {}).items():
+        arrays[f"analytic_{axis}"] = h
+    p_npz = write_npz(out / "table3_hqsf.npz", arrays)
     return [p_csv, p_json, p_npz]
+
+
+def nominal_records(seed: int = 0, *, duration: float | None = None):
+    """Records of the nominal run, with and without cue noise (Figs. 12-14)."""
+    from ..config import table3_config
+    from .engine import simulate
+
+    kw = {} if duration is None else {"duration": float(duration)}
+    cfgs = [table3_config("nominal", **kw), table3_config("nominal", noise=False, name="nominal_no_noise", **kw)]
+    return simulate(cfgs, [seed], records=True)
+
+
+def write_nominal_records(rec, out_dir) -> Path:
+    """``nominal_records.npz``: time, the commands and the recorded signals of
+    :func:`nominal_records` (leading axes: [with noise, without], seed)."""
+    c = rec.commands
+    arrays = {"time": rec.records["time"], "y_des": c.y_des, "h_des": c.h_des, "y_c": c.y_c, "h_c": c.h_c}
+    for k, v in rec.records.items():
+        if k != "time":
+            arrays[k] = v
+    return write_npz(Path(out_dir) / "nominal_records.npz", arrays)
 
 
 def format_table3(res: dict) -> str:
@@ -206,3 +165,4 @@ def format_table3(res: dict) -> str:
     lines.append(f"noise floors (nominal vs an independent nominal ensemble): metric {r0['noise_floor']:.3f}, "
                  f"metric_mean {r0['noise_floor_mean']:.3f}; seeds per configuration: {r0['seeds']}")
     return "\n".join(lines)
+

@@ -1,24 +1,19 @@
-"""Figures of the rotorcraft example (paper's Figs. 12-20), headless (Agg)."""
+"""Figures of the rotorcraft example (paper's Figs. 12-20), drawn from the files
+``jaxfid reproduce`` writes (never simulating), headless (Agg)."""
 
 from __future__ import annotations
 
-import os
+import json
 from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("MPLBACKEND", "Agg")
+__all__ = ["table3_figures", "read_table3", "HQSF_UNITS"]
 
-__all__ = ["nominal_records", "table3_figures", "make_all"]
-
-
-def nominal_records(seed: int = 0):
-    """Records of the nominal run (with and without cue noise) for Figs. 12-14."""
-    from ..config import table3_config
-    from ..studies.engine import simulate
-
-    cfgs = [table3_config("nominal"), table3_config("nominal", noise=False, name="nominal_no_noise")]
-    return simulate(cfgs, [seed], records=True)
+#: what U_M/C is per: the roll command phi_c is an angle in rad, the heave command hdot_c
+#: a rate in ft/s (the vehicle's units), so the two axes' HQSFs differ in scale (roll ~20,
+#: heave ~0.8) and only their normalised changes (Eq. 9) are compared
+HQSF_UNITS = {"roll": "per rad of phi_c", "heave": "per ft/s of hdot_c"}
 
 
 def _plt():
@@ -30,19 +25,39 @@ def _plt():
     return plt
 
 
-def table3_figures(res: dict, rec, out_dir) -> list[Path]:
-    """Figs. 12-20 from a :func:`jaxfid.table3.run_table3` result and nominal records."""
-    from ..discrete import config_pilot
-    from ..config import table3_config
-    from ..estimate.hqsf import analytic_hqsf
-    from ..model.loop import build_network
+def read_table3(results_dir) -> dict:
+    """``table3.json`` and ``table3_hqsf.npz`` of a results folder as one dict: ``rows``,
+    ``settings``, ``omega``, ``hqsf_ensemble``, ``per_record_hqsf``, ``analytic``,
+    ``duration``."""
+    d = Path(results_dir)
+    for f in ("table3.json", "table3_hqsf.npz"):
+        if not (d / f).is_file():
+            raise ValueError(f"{d}: no {f}; run `jaxfid reproduce --out {d}` first")
+    doc = json.loads((d / "table3.json").read_text())
+    z = np.load(d / "table3_hqsf.npz")
+    res = {"rows": doc["rows"], "settings": doc["settings"], "omega": z["omega"],
+           "hqsf_ensemble": {k[len("ensemble_"):]: z[k] for k in z.files if k.startswith("ensemble_")},
+           "per_record_hqsf": {k[len("per_record_"):]: z[k] for k in z.files if k.startswith("per_record_")},
+           "analytic": {a: z[f"analytic_{a}"] for a in ("roll", "heave") if f"analytic_{a}" in z.files}}
+    res["duration"] = float(doc["settings"]["configs"]["nominal"]["duration"])
+    return res
 
+
+def table3_figures(results_dir, out_dir) -> list[Path]:
+    """Figs. 12-20 from the files ``jaxfid reproduce`` wrote in ``results_dir``
+    (``table3.json``, ``table3_hqsf.npz``, ``nominal_records.npz``)."""
     plt = _plt()
+    res = read_table3(results_dir)
+    p_rec = Path(results_dir) / "nominal_records.npz"
+    if not p_rec.is_file():
+        raise ValueError(f"{results_dir}: no nominal_records.npz; run `jaxfid reproduce --out {results_dir}` "
+                         f"without --no-figures first")
+    rec = np.load(p_rec)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    t = rec.records["time"]
-    cm = rec.commands
+    t = rec["time"]
+    run = f"{res['settings']['seeds']} seeds, {res['duration']:g} s runs"
 
     def save(fig, name):
         p = out / name
@@ -50,27 +65,25 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
         plt.close(fig)
         paths.append(p)
 
-    for sig, fname, ylabel, title in (("delta_A", "fig12_lateral_cyclic.png", "delta_A, in.", "Fig. 12 lateral cyclic, nominal"),
-                                      ("delta_C", "fig13_collective.png", "delta_C, in.", "Fig. 13 collective, nominal")):
+    for sig, fname, ylabel, title in (("delta_A", "fig12_lateral_cyclic.png", "delta_A, in.", f"Fig. 12 lateral cyclic, nominal ({res['duration']:g} s run)"),
+                                      ("delta_C", "fig13_collective.png", "delta_C, in.", f"Fig. 13 collective, nominal ({res['duration']:g} s run)")):
         fig, ax = plt.subplots(figsize=(7, 3.2))
-        ax.plot(t, rec.records[sig][0, 0], lw=0.8, label="with visual cue model (seed 0)")
-        ax.plot(t, rec.records[sig][1, 0], lw=1.2, ls="--", label="holds only, no cue noise")
+        ax.plot(t, rec[sig][0, 0], lw=0.8, label="with visual cue model (seed 0)")
+        ax.plot(t, rec[sig][1, 0], lw=1.2, ls="--", label="holds only, no cue noise")
         ax.set(xlabel="time, s", ylabel=ylabel, title=title, xlim=(t[0], 20))
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         save(fig, fname)
     fig, ax = plt.subplots(figsize=(7, 3.2))
-    ax.plot(t, cm.y_des, "k", lw=2, alpha=0.4, label="y_des (Eq. 11)")
-    ax.plot(t, rec.records["y"][0, 0], lw=1, label="y, with visual cue model")
-    ax.plot(t, cm.y_c, lw=0.8, ls=":", label="y_c (inverse-dynamics command)")
-    ax.set(xlabel="time, s", ylabel="y, ft", title="Fig. 14 lateral response, nominal", xlim=(t[0], 20))
+    ax.plot(t, rec["y_des"], "k", lw=2, alpha=0.4, label="y_des (Eq. 11)")
+    ax.plot(t, rec["y"][0, 0], lw=1, label="y, with visual cue model")
+    ax.plot(t, rec["y_c"], lw=0.8, ls=":", label="y_c (inverse-dynamics command)")
+    ax.set(xlabel="time, s", ylabel="y, ft", title=f"Fig. 14 lateral response, nominal ({res['duration']:g} s run)", xlim=(t[0], 20))
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     save(fig, "fig14_lateral_response.png")
 
     om = res["omega"]
-    nom_cfg = table3_config("nominal")
-    net = build_network(config_pilot(nom_cfg), "perfect")
     for k, (axis, fname) in enumerate((("roll", "fig15_hqsf_roll.png"), ("heave", "fig16_hqsf_heave.png"))):
         pr = res["per_record_hqsf"]["nominal"][:, k]
         fig, ax = plt.subplots(figsize=(6.5, 4))
@@ -78,8 +91,9 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
         ax.fill_between(om, lo, hi, color="C0", alpha=0.2, label="per-record 10-90% band")
         ax.plot(om, pr[0], color="C0", lw=0.8, label="with visual model, one record (seed 0)")
         ax.plot(om, res["hqsf_ensemble"]["nominal"][k], color="C1", lw=1.5, label="with visual model, ensemble H1")
-        ax.plot(om, analytic_hqsf(net, axis, om), "k--", lw=1.5, label="without visual model (analytic)")
-        ax.set(xlabel="omega, rad/s", ylabel="|U_M/C|", title=f"Fig. {15 + k} HQSF, {axis} axis (nominal)", xlim=(0, 10))
+        ax.plot(om, res["analytic"][axis], "k--", lw=1.5, label="without visual model (analytic)")
+        ax.set(xlabel="omega, rad/s", ylabel=f"|U_M/C|, {HQSF_UNITS[axis]}",
+               title=f"Fig. {15 + k} HQSF, {axis} axis (nominal; {run})", xlim=(0, 10))
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         save(fig, fname)
@@ -88,7 +102,7 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6.5, 4))
     ax.plot(om, H0[0], "k")
     ax.fill_between(om, 0, H0[0], alpha=0.3)
-    ax.set(xlabel="omega, rad/s", ylabel="HQSF", title="Fig. 17 normalizing area, roll HQSF (nominal, ensemble)", xlim=(0, 10))
+    ax.set(xlabel="omega, rad/s", ylabel=f"HQSF |U_M/C|, {HQSF_UNITS['roll']}", title=f"Fig. 17 normalizing area, roll HQSF (nominal, ensemble; {run})", xlim=(0, 10))
     ax.grid(alpha=0.3)
     save(fig, "fig17_normalizing_area_roll.png")
     fig, ax = plt.subplots(figsize=(6.5, 4))
@@ -97,7 +111,8 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
         ax.plot(om, H0[1], "k", label="nominal")
         ax.plot(om, H1[1], "C3", label="configuration 1")
         ax.fill_between(om, H0[1], H1[1], color="C3", alpha=0.3, label="delta area")
-    ax.set(xlabel="omega, rad/s", ylabel="HQSF", title="Fig. 18 delta area, heave HQSF (ensemble)", xlim=(0, 10))
+    ax.set(xlabel="omega, rad/s", ylabel=f"HQSF |U_M/C|, {HQSF_UNITS['heave']}",
+           title=f"Fig. 18 delta area, heave HQSF (ensemble; {run})", xlim=(0, 10))
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     save(fig, "fig18_delta_area_heave.png")
@@ -124,27 +139,10 @@ def table3_figures(res: dict, rec, out_dir) -> list[Path]:
             if rows[n]["status"] == "unstable":
                 ax.text(xi, 0.02, "Unstable", rotation=90, ha="center", va="bottom", fontsize=8)
         ax.set_xticks(x, labels)
-        ax.set(ylabel="fidelity metric", title=title)
+        ax.set(ylabel="fidelity metric", title=f"{title} ({run})")
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         ax.grid(alpha=0.3, axis="y")
         save(fig, fname)
     return paths
 
 
-def make_all(out_dir, *, seeds: int = 32, remnant_seeds: int | None = None, quick: bool = False, progress=None) -> list[Path]:
-    """Every figure of the project (``jaxfid figures``)."""
-    from ..studies.table3 import run_table3
-
-    res = run_table3(seeds, progress=progress)
-    rec = nominal_records()
-    paths = table3_figures(res, rec, out_dir)
-    from .remnant_figures import make_figures as remnant_figures
-
-    kw = {"quick": quick}
-    if remnant_seeds is not None:
-        kw["seeds"] = remnant_seeds
-    paths += list(remnant_figures(out_dir, **kw))
-    from ..studies.sweep import sweep_figures
-
-    paths += list(sweep_figures(out_dir, quick=quick, progress=progress))
-    return paths

@@ -1,0 +1,154 @@
+"""The store: what a study writes and reads back, in one format (issue 12).
+
+* one atomic writer (:func:`write_atomic`: a temporary file in the same folder, then
+  ``os.replace``), every file mode 0644 whatever the umask's default for temporary files;
+* one checkpoint format (:func:`save_chunk` / :func:`load_chunk`): an ``.npz`` per finished
+  chunk holding the kernel's reductions, the study's hash and the run indices; an
+  unreadable or truncated file is recomputed, a chunk of another study refused;
+* one column list (:data:`RESULT_COLUMNS`, the per-configuration summary columns every
+  result table shares) and one cell format (:func:`cell`);
+* :func:`versions` (the package versions every result file records).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_atomic", "write_text", "write_npz", "write_json", "save_chunk", "load_chunk", "chunk_done",
+           "RESULT_COLUMNS", "cell", "csv_text", "versions", "FILE_MODE"]
+
+#: mode of every file the store writes
+FILE_MODE = 0o644
+
+#: The summary columns of every result table (``table3.csv`` after its configuration
+#: columns, a sweep's ``results.csv`` after its parameters), in this order.
+RESULT_COLUMNS = ("status", "metric", "metric_roll", "metric_heave", "metric_mean", "metric_ci_low", "metric_ci_high",
+                  "noise_floor", "noise_floor_mean", "unstable_fraction", "linear_stable", "seeds",
+                  "linear_spectral_radius", "linear_growth_per_s", "rms_error_y_ft", "rms_error_h_ft")
+
+
+def write_atomic(path, write) -> Path:
+    """Write ``path`` atomically: ``write(fileobj)`` into a temporary file beside it
+    (binary), then rename; mode :data:`FILE_MODE`.  An interrupted write leaves the old
+    file (or none) and a ``.*.part`` file that the next run removes."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=".", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_text(path, text: str) -> Path:
+    return write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def write_json(path, doc) -> Path:
+    clean = lambda v: None if isinstance(v, float) and not np.isfinite(v) else v
+    return write_text(path, json.dumps(_walk(doc, clean), indent=1, default=float))
+
+
+def _walk(v, f):
+    if isinstance(v, dict):
+        return {k: _walk(x, f) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_walk(x, f) for x in v]
+    return f(v)
+
+
+def write_npz(path, arrays: dict) -> Path:
+    return write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
+def save_chunk(path, arrays: dict, *, study_hash: str, runs) -> Path:
+    """A finished chunk: ``arrays`` (numpy) plus the study's hash and its run indices."""
+    return write_npz(path, {**arrays, "study_hash": np.array(study_hash), "runs": np.asarray(runs)})
+
+
+def _other_study(path, h, study_hash):
+    return ValueError(f"{path}: chunk of a different study (hash {h}, this study {study_hash}); "
+                      f"use another --out directory")
+
+
+def load_chunk(path, study_hash: str) -> dict | None:
+    """A finished chunk's arrays, or None when it is missing or unreadable (a truncated
+    file is recomputed); a chunk of another study raises."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception:  # noqa: BLE001 - unreadable: recompute (atomic writes make this a disk fault)
+        return None
+    h = str(d.get("study_hash"))
+    if h != study_hash:
+        raise _other_study(path, h, study_hash)
+    return d
+
+
+def chunk_done(path, study_hash: str) -> bool:
+    """A finished chunk of this study is on disk (refuses one of another study)."""
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        with np.load(path) as z:
+            h = str(z["study_hash"])
+    except Exception:  # noqa: BLE001 - unreadable: recompute it
+        return False
+    if h != study_hash:
+        raise _other_study(path, h, study_hash)
+    return True
+
+
+def cell(v) -> str:
+    """A result table's cell: '' for None and non-finite floats, 6 significant digits."""
+    if v is None:
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        if not np.isfinite(v):
+            return ""
+        return f"{v:.6g}"
+    return str(v)
+
+
+def csv_text(header, rows, *, lineterminator: str = "\n") -> str:
+    """A CSV table as text (``table3.csv`` keeps the csv module's default ``\r\n``)."""
+    import csv
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator=lineterminator)
+    w.writerow(header)
+    for r in rows:
+        w.writerow(r)
+    return buf.getvalue()
+
+
+def versions() -> dict:
+    """Package versions and platform, recorded in every result file."""
+    import control
+    import jax
+    import scipy
+
+    from .. import __version__
+
+    return {"jaxfid": __version__, "python": sys.version.split()[0], "jax": jax.__version__, "numpy": np.__version__,
+            "scipy": scipy.__version__, "control": control.__version__, "platform": platform.platform(),
+            "jax_backend": jax.default_backend()}
