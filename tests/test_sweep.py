@@ -1,4 +1,4 @@
-"""Parameter sweeps (issue 7): study validation with key paths, resumable chunked runs
+"""Studies (issues 7, 12): study validation with key paths, resumable chunked runs
 (SIGKILL part way, rerun, identical results.csv), changed-study refusal, headless maps."""
 
 import os
@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxfid.studies.sweep import load_study, mirror_comparison, plot_study, read_results, resolve_study, run_sweep, study_toml
+from jaxfid.plots.sweep import plot_study
+from jaxfid.studies.study import load_study, mirror_comparison, read_results, resolve_study, study_toml
+from jaxfid.studies.study import run_study as run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,31 +47,72 @@ def tiny_run(tmp_path_factory):
     return study, d / "out", res
 
 
-def test_killed_sweep_resumes_to_identical_results(tiny_run, tmp_path):
-    """A sweep killed (SIGKILL) after its first chunk is written and then rerun gives a
-    results.csv byte-identical to an uninterrupted run's, and reuses the finished chunks."""
-    study, ref_dir, _ = tiny_run
-    out = tmp_path / "out"
-    env = dict(os.environ, JAXFID_SWEEP_TEST_DELAY_S="0.3", MPLBACKEND="Agg")  # widen the in-flight window
-    cmd = [sys.executable, "-m", "jaxfid.cli", "sweep", str(study), "--out", str(out)]
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+#: the child process of the kill tests: the sweep CLI, with (optionally) a pause injected
+#: from the test side between writing a chunk's temporary file and renaming it (the store
+#: has no hook of its own: nothing in production code waits for a test)
+_CHILD = """
+import sys, time
+import jaxfid.studies.store as store
+delay = float(sys.argv[1])
+if delay:
+    orig = store.os.replace
+    def slow_replace(src, dst, _orig=orig):
+        time.sleep(delay)
+        return _orig(src, dst)
+    store.os.replace = slow_replace
+from jaxfid.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def _kill_after_first_chunk(study, out, *, delay: float, extra: float = 0.0):
+    """Start the sweep in a child, SIGKILL it once a chunk is on disk (``extra`` seconds
+    later); return the chunks finished before the kill."""
+    cmd = [sys.executable, "-c", _CHILD, str(delay), "sweep", str(study), "--out", str(out), "--devices", "1"]
+    proc = subprocess.Popen(cmd, env=dict(os.environ, MPLBACKEND="Agg"), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
     t0 = time.monotonic()
     chunks = out / "chunks"
     while not (chunks.is_dir() and any(chunks.glob("g*.npz"))):
         assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() - t0 < 60, "no chunk written within 60 s"
+        assert time.monotonic() - t0 < 120, "no chunk written within 120 s"
         time.sleep(0.01)
+    time.sleep(extra)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-    done_before = {p.name for p in chunks.glob("g*.npz")}
+    return {p.name for p in chunks.glob("g*.npz")}, proc.returncode
+
+
+def test_killed_sweep_resumes_to_identical_results(tiny_run, tmp_path):
+    """A sweep killed (SIGKILL) while a chunk is in flight (a 0.3 s pause injected from
+    the test side before the rename) and then rerun gives a results.csv byte-identical to
+    an uninterrupted run's, reuses the finished chunks and leaves no temporary file."""
+    study, ref_dir, _ = tiny_run
+    out = tmp_path / "out"
+    done_before, rc = _kill_after_first_chunk(study, out, delay=0.3)
+    assert rc == -signal.SIGKILL
     assert 1 <= len(done_before) < 6, done_before
     assert not (out / "results.csv").exists()
     res = run_sweep(study, out)
     computed, skipped = res["chunks"]
     assert skipped == len(done_before) and computed + skipped == 6
-    assert not list(chunks.glob(".*.part")), "the killed chunk's temporary file was left behind"
+    assert not list((out / "chunks").glob(".*.part")), "the killed chunk's temporary file was left behind"
     assert (out / "results.csv").read_bytes() == (ref_dir / "results.csv").read_bytes()
+
+
+def test_killed_at_random_points_resumes_to_identical_results(tiny_run, tmp_path):
+    """Without any injected pause, kills at three random moments after the first chunk
+    (seeded: reproducible) each resume to the uninterrupted run's results.csv, byte for
+    byte (a kill may land in a write, a rename, the outputs or after the end)."""
+    study, ref_dir, _ = tiny_run
+    rng = np.random.default_rng(12)
+    for k, extra in enumerate(rng.uniform(0.0, 1.5, 3)):
+        out = tmp_path / f"out{k}"
+        _kill_after_first_chunk(study, out, delay=0.0, extra=float(extra))
+        res = run_sweep(study, out)
+        assert sum(res["chunks"]) == 6
+        assert not list((out / "chunks").glob(".*.part"))
+        assert (out / "results.csv").read_bytes() == (ref_dir / "results.csv").read_bytes(), extra
 
 
 def test_results_files(tiny_run):
@@ -188,7 +231,7 @@ def test_ranges_lists_and_motion_filter_parameters():
     assert mo["roll"] == "0.8(0)^2/[0.707,0.5]" and mo["vertical"] == "0.8(0)^2/[0.707,0.6]"
     with pytest.raises(ValueError, match="parameters.motion_gain_roll.*no gain"):
         resolve_study({"base": "nominal", "seeds": 2, "parameters": {"motion_gain_roll": [0.4]}})
-    from jaxfid.studies.sweep import _nominal_for, _plan
+    from jaxfid.studies.study import _nominal_for, _plan
 
     d = resolve_study({"base": {"base": "1", "duration": 4.0}, "seeds": 2, "parameters": {"ts": [0.06, 0.03]}})
     plan = _plan(d)
@@ -218,17 +261,17 @@ def test_plot_map_and_line_headless(tiny_run, tmp_path):
 
 
 def test_outputs_with_complex64_dfts_match(tiny_run, tmp_path, monkeypatch):
-    """Large studies gather their DFTs as complex64 (rollout.DFT_STORE_BUDGET_BYTES): the
+    """Large studies gather their DFTs as complex64 (engine.DFT_STORE_BUDGET_BYTES): the
     same finished chunks summarised that way give every metric of the complex128 summary
     to 1e-5 relative (reference: the uninterrupted complex128 run of the fixture)."""
     import shutil
 
-    from jaxfid.kernel import rollout
+    from jaxfid.studies import engine
 
     study, ref_dir, _ = tiny_run
     out = tmp_path / "out"
     shutil.copytree(ref_dir, out)
-    monkeypatch.setattr(rollout, "DFT_STORE_BUDGET_BYTES", 0)
+    monkeypatch.setattr(engine, "DFT_STORE_BUDGET_BYTES", 0)
     res = run_sweep(study, out)
     assert res["chunks"] == (0, 6)  # nothing recomputed: only the outputs
     a, b = np.load(ref_dir / "results.npz"), np.load(out / "results.npz")

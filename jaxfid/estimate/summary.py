@@ -10,7 +10,6 @@ from typing import NamedTuple
 import numpy as np
 
 from ..config import BAND
-from .hqsf import ensemble_hqsf  # noqa: F401  (re-exported for the studies' nominal HQSF)
 from .metric import bootstrap_ci, ensemble_metric, per_record_metric
 from .stability import combined_status, linear_verdict, simulated_verdict
 

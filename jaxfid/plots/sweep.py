@@ -10,6 +10,10 @@ import numpy as np
 from ..config import TABLE3
 from ..studies.study import read_results
 
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
 __all__ = ["plot_study"]
 
 

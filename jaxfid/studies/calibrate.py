@@ -28,7 +28,6 @@ Magdaleno, AMRL-TR-71-63, 1971.
 from __future__ import annotations
 
 import functools
-import json
 import math
 import pathlib
 from typing import NamedTuple

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import METRIC_OMEGA, SimConfig
-from ..discrete import OUT_SIGNALS, Problem, prepare, same_layout_fields
+from ..discrete import OUT_SIGNALS, prepare, same_layout_fields
 from ..kernel.rollout import N_SEGMENTS, Reductions, kernel_static, rollout, seed_keys, shared_inputs
 from ..kernel.sharding import default_tile, put_seeds, seed_mesh, to_host
 from ..model.inverse import Commands

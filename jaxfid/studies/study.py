@@ -60,14 +60,10 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import io
 import itertools
 import json
 import math
-import os
 import re
-import sys
-import tempfile
 import time
 import tomllib
 from dataclasses import dataclass, fields, replace
@@ -78,7 +74,7 @@ import numpy as np
 
 from ..config import CHANNELS, METRIC_OMEGA, TABLE3, SimConfig, config_from_dict, config_to_dict, load_config, table3_config
 from ..model.motion import AXES, TABLE1
-from .store import RESULT_COLUMNS, cell, chunk_done, csv_text, load_chunk, save_chunk, versions, write_json, write_npz, write_text
+from .store import RESULT_COLUMNS, cell, chunk_done, csv_text, load_chunk, save_chunk, versions, write_npz, write_text
 
 __all__ = ["Study", "load_study", "resolve_study", "run_study", "read_results", "mirror_comparison", "study_toml",
            "builtin_study", "BUILTIN_STUDIES", "PARAMETER_NAMES", "NOMINAL_B_OFFSET", "MAX_SEED"]
@@ -1039,55 +1035,3 @@ def mirror_comparison(rows, a: str = "del_m", b: str = "del_v") -> dict:
         out["mean_metric_mean_gain"] = float(np.mean(gains_m))
         out["metric_mean_visual_lead_better"] = int(np.sum(np.array(gains_m) > 0))
     return out
-
-
-def mirror_comparison(rows, a: str = "del_m", b: str = "del_v") -> dict:
-    """Visual leading motion (del_v < del_m) against its mirror (del_m and del_v swapped)
-    over every mirrored pair of a del_m x del_v map.
-
-    Returns counts: ``pairs``; ``visual_lead_better`` (stable where the mirror is
-    unstable, or a lower ensemble metric when both are stable); ``motion_lead_better``;
-    ``both_unstable``; and the mean metric difference (motion-leading minus
-    visual-leading) over pairs stable on both sides.
-    """
-    by = {(r[a], r[b]): r for r in rows}
-    out = {"pairs": 0, "visual_lead_better": 0, "motion_lead_better": 0, "both_unstable": 0, "ties": 0,
-           "stable_pairs": 0, "mean_metric_gain": float("nan"), "mean_metric_mean_gain": float("nan"),
-           "only_visual_lead_stable": 0, "only_motion_lead_stable": 0}
-    gains, gains_m = [], []
-    for (dm, dv), vis in by.items():
-        if not dv < dm or (dv, dm) not in by:
-            continue
-        mot = by[(dv, dm)]  # motion leads: del_m < del_v
-        out["pairs"] += 1
-        sv, sm = vis["status"] == "stable", mot["status"] == "stable"
-        if not sv and not sm:
-            out["both_unstable"] += 1
-        elif sv and not sm:
-            out["visual_lead_better"] += 1
-            out["only_visual_lead_stable"] += 1
-        elif sm and not sv:
-            out["motion_lead_better"] += 1
-            out["only_motion_lead_stable"] += 1
-        else:
-            out["stable_pairs"] += 1
-            d = mot["metric"] - vis["metric"]
-            gains.append(d)
-            if mot.get("metric_mean") is not None and vis.get("metric_mean") is not None:
-                gains_m.append(mot["metric_mean"] - vis["metric_mean"])
-            if d > 0:
-                out["visual_lead_better"] += 1
-            elif d < 0:
-                out["motion_lead_better"] += 1
-            else:
-                out["ties"] += 1
-    if gains:
-        out["mean_metric_gain"] = float(np.mean(gains))
-        out["min_metric_gain"] = float(np.min(gains))
-        out["max_metric_gain"] = float(np.max(gains))
-    if gains_m:
-        out["mean_metric_mean_gain"] = float(np.mean(gains_m))
-        out["metric_mean_visual_lead_better"] = int(np.sum(np.array(gains_m) > 0))
-    return out
-
-
