@@ -17,7 +17,7 @@ import numpy as np
 from jaxfid.config import table3_config
 from jaxfid.estimate.hqsf import ensemble_hqsf, per_record_hqsf
 from jaxfid.estimate.metric import axis_metric, fidelity_metric
-from jaxfid.kernel.rollout import simulate
+from jaxfid.studies.engine import simulate
 
 
 def main():

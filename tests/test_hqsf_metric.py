@@ -11,7 +11,7 @@ from jaxfid.discrete import config_pilot
 from jaxfid.estimate.hqsf import analytic_hqsf, ensemble_hqsf, per_record_hqsf
 from jaxfid.model.loop import build_network
 from jaxfid.estimate.metric import axis_metric, bootstrap_ci, fidelity_metric
-from jaxfid.kernel.rollout import simulate
+from jaxfid.studies.engine import simulate
 
 
 @pytest.fixture(scope="module")
@@ -104,15 +104,14 @@ def test_bootstrap_interval_covers_mean():
 
 
 def test_reproduce_twice_identical_csv(tmp_path):
-    """`run_table3` twice with the same seeds (fresh output folders) writes byte-identical
+    """`reproduce` twice with the same seeds (fresh output folders) writes byte-identical
     table3.csv files; the header is the issue's column list; unstable rows have empty
     metric cells and no NaN appears anywhere."""
-    from jaxfid.studies.table3 import COLUMNS, run_table3, write_table3
+    from jaxfid.studies.table3 import COLUMNS, reproduce
 
     outs = []
     for k in range(2):
-        res = run_table3(4, overrides={"duration": 8.0}, cache_dir=tmp_path / f"c{k}")
-        write_table3(res, tmp_path / f"o{k}")
+        reproduce(tmp_path / f"o{k}", 4, duration=8.0)
         outs.append((tmp_path / f"o{k}" / "table3.csv").read_text())
     assert outs[0] == outs[1]
     rows = list(csv.DictReader(outs[0].splitlines()))
@@ -129,13 +128,15 @@ def test_reproduce_twice_identical_csv(tmp_path):
 
 def test_reproduce_resumes_from_chunks(tmp_path):
     """A rerun in the same folder loads every finished chunk instead of recomputing and
-    gives the same table."""
-    from jaxfid.studies.table3 import run_table3
+    gives the same table, byte for byte."""
+    from jaxfid.studies.table3 import reproduce
 
-    a = run_table3(4, overrides={"duration": 4.0}, cache_dir=tmp_path, chunk=2)
-    b = run_table3(4, overrides={"duration": 4.0}, cache_dir=tmp_path, chunk=2)
-    assert b["timing"]["chunks_cached"] == 2
-    assert [r["metric"] for r in a["rows"]] == [r["metric"] for r in b["rows"]]
+    a = reproduce(tmp_path, 4, duration=4.0, chunk=2)
+    first = (tmp_path / "table3.csv").read_bytes()
+    b = reproduce(tmp_path, 4, duration=4.0, chunk=2)
+    assert a["timing"]["chunks_computed"] == 2 and b["timing"]["chunks_computed"] == 0
+    assert b["timing"]["chunks_skipped"] == 2
+    assert (tmp_path / "table3.csv").read_bytes() == first
 
 
 def test_reproduce_cli_duration_and_memory_note(tmp_path, capsys):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import scipy.signal
 
-import jaxfid  # noqa: F401  (x64)
-from jaxfid import remnant as R
-from jaxfid import visual_cue as V
+
+from jaxfid.studies import remnant as R
+from jaxfid.model import visual_cue as V
 
 PLANTS = ("1/(0)", "1/s^2")
 
@@ -227,9 +227,12 @@ def test_bad_task_input_names_parameter(kw, match):
 
 def test_figures_run_headless(tmp_path):
     """Figs. 4-7 are written headless (Agg) in quick mode (python-control's
-    run-the-examples practice: the figure code runs in CI on a small seed count)."""
-    from jaxfid.plots.remnant_figures import FIGURE_NAMES, make_figures
+    run-the-examples practice: the figure code runs in CI on a small seed count): the
+    data computed by the study layer, then drawn from its files by the plot layer."""
+    from jaxfid.plots.remnant import FIGURE_NAMES, remnant_figures
+    from jaxfid.studies.remnant_figures import remnant_figure_data
 
-    paths = make_figures(tmp_path, seeds=2, quick=True)
+    remnant_figure_data(tmp_path / "data", seeds=2, quick=True)
+    paths = remnant_figures(tmp_path / "data", tmp_path)
     assert [p.name for p in paths] == list(FIGURE_NAMES)
     assert all(p.stat().st_size > 20_000 for p in paths)
