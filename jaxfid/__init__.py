@@ -3,15 +3,58 @@
 The method is Hess & Siwakosit, "Assessment of Flight Simulator Fidelity in Multiaxis
 Tasks Including Visual Cue Quality", J. Aircraft 38(4), 2001.
 
-Layers, data flowing one way (``README.md``, Layout): :mod:`jaxfid.config` (configurations,
-shared constants, validators) -> :mod:`jaxfid.model` (the paper's blocks) ->
-:mod:`jaxfid.discrete` -> :mod:`jaxfid.kernel` (the scan) -> :mod:`jaxfid.estimate`
-(HQSF, metric, stability) -> :mod:`jaxfid.studies` (engine, store, Table 3, sweeps,
-remnant, calibration) -> :mod:`jaxfid.plots` -> :mod:`jaxfid.cli`.
+The front door (a flat namespace over the layers; each name is imported when first
+used)::
+
+    import jaxfid
+    cfg = jaxfid.table3_config("2")                      # or jaxfid.load_config("my.toml")
+    summary, result = jaxfid.evaluate(cfg, seeds=32)     # the configuration, its nominal, the floors
+    print(summary.status, summary.metric, summary.metric_mean, summary.metric_ci_low, summary.metric_ci_high)
+    jaxfid.reproduce("results/table3", seeds=128)        # Table 3, resumable, with its files
+    jaxfid.run_study("delays", "results/sweep_delm_delv")  # a built-in study or a TOML file
+
+Layers, data flowing one way (``README.md``, Layout): :mod:`jaxfid.config` ->
+:mod:`jaxfid.runtime` -> :mod:`jaxfid.model` -> :mod:`jaxfid.discrete` ->
+:mod:`jaxfid.kernel` -> :mod:`jaxfid.estimate` -> :mod:`jaxfid.studies` ->
+:mod:`jaxfid.plots` -> :mod:`jaxfid.cli`.
 
 Importing jaxfid changes nothing outside it: no environment variable, no jax setting,
-no lowering.  :func:`jaxfid.runtime.configure` does that, when asked (the CLI and the
-front door's functions call it with its defaults).
+no lowering.  :func:`jaxfid.runtime.configure` does that when asked; the front door's
+functions call it with its defaults when nothing has.
 """
 
 __version__ = "0.1.0"
+
+#: front-door name -> (module, attribute)
+_FRONT_DOOR = {
+    "SimConfig": ("jaxfid.config", "SimConfig"),
+    "load_config": ("jaxfid.config", "load_config"),
+    "table3_config": ("jaxfid.config", "table3_config"),
+    "configure": ("jaxfid.runtime", "configure"),
+    "simulate": ("jaxfid.studies.engine", "simulate"),
+    "RolloutResult": ("jaxfid.studies.engine", "RolloutResult"),
+    "ConfigSummary": ("jaxfid.estimate.summary", "ConfigSummary"),
+    "summarize": ("jaxfid.estimate.summary", "summarize"),
+    "evaluate": ("jaxfid.studies.study", "evaluate"),
+    "Study": ("jaxfid.studies.study", "Study"),
+    "load_study": ("jaxfid.studies.study", "as_study"),
+    "run_study": ("jaxfid.studies.study", "run_study"),
+    "reproduce": ("jaxfid.studies.table3", "reproduce"),
+}
+
+__all__ = ["__version__", *_FRONT_DOOR]
+
+
+def __getattr__(name):
+    if name in _FRONT_DOOR:
+        import importlib
+
+        mod, attr = _FRONT_DOOR[name]
+        value = getattr(importlib.import_module(mod), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'jaxfid' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(__all__)

@@ -67,57 +67,67 @@ def _progress(label):
 
 
 def cmd_simulate(args) -> int:
+    """One configuration: its status, tracking errors and every metric column of
+    ``table3.csv`` (against its nominal on the same seeds and the independent nominal
+    ensemble, as a study would), written to ``summary.json`` (and ``records.npz``)."""
+    from dataclasses import replace
     from pathlib import Path
 
     import numpy as np
 
     from .config import config_to_dict, load_config
-    from .studies.engine import simulate
-    from .estimate.stability import combined_status, linear_verdict, simulated_verdict
-    from .studies.table3 import versions
+    from .estimate.stability import simulated_verdict
+    from .studies.store import versions, write_json, write_npz
+    from .studies.study import evaluate
 
     cfg = load_config(args.config)
-    from dataclasses import replace
-
     if args.no_noise:
         cfg = replace(cfg, noise=False)
     if args.no_cues:
         cfg = replace(cfg, cues=False)
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.seeds < 2:
+        raise ValueError(f"--seeds must be >= 2 (the ensemble metric needs two), got {args.seeds}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = np.arange(args.seeds)
-    r = simulate([cfg], seeds, records=args.records, dtype=args.dtype, progress=_progress(cfg.name))
-    lin = linear_verdict(r.models[0])
+    s, r = evaluate(cfg, seeds, dtype=args.dtype, records=args.records, progress=_progress(cfg.name))
     sv = simulated_verdict(r.alive[0], r.env[0], cfg)
     ok = r.alive[0] & ~sv["diverged"]
+    row = s.row()
     summ = {
         "config": config_to_dict(cfg), "seeds": seeds.tolist(), "dtype": args.dtype,
-        "linear": lin, "unstable_fraction": sv["unstable_fraction"],
-        "status": combined_status(lin["stable"], sv["unstable_fraction"]),
+        "linear": {"stable": s.linear_stable, "spectral_radius": s.linear_spectral_radius,
+                   "growth_per_s": s.linear_growth_per_s},
+        "unstable_fraction": s.unstable_fraction, "status": s.status,
         "diverged_seeds": seeds[sv["diverged"]].tolist(),
-        "rms_error_ft": {"y": float(r.rms_err[0, ok, 0].mean()) if ok.any() else None,
-                         "h": float(r.rms_err[0, ok, 1].mean()) if ok.any() else None},
+        "rms_error_ft": {"y": row["rms_error_y_ft"], "h": row["rms_error_h_ft"]},
         "max_error_ft": {"y": float(r.max_err[0, ok, 0].max()) if ok.any() else None,
                          "h": float(r.max_err[0, ok, 1].max()) if ok.any() else None},
+        "metrics": {k: row[k] for k in ("metric", "metric_roll", "metric_heave", "metric_mean", "metric_ci_low",
+                                        "metric_ci_high", "noise_floor", "noise_floor_mean")},
+        "nominal": "the Table 3 nominal simulator with this configuration's pilot-side and run settings, "
+                   "on the same seeds (metric) and on seeds + 10**6 (metric_mean, the floors)",
         "command_shift_s": list(r.commands.shift), "timing": r.timing, "versions": versions(),
     }
-    (out / "summary.json").write_text(json.dumps(summ, indent=1, default=float))
+    write_json(out / "summary.json", summ)
     if args.records:
         rec = r.records
         c = r.commands
         B = seeds.size
         tile = lambda a: np.broadcast_to(np.asarray(a), (B, a.size)).copy()
-        np.savez(out / "records.npz", time=rec["time"], y=rec["y"][0], h=rec["h"][0], y_des=tile(c.y_des),
-                 h_des=tile(c.h_des), y_c=tile(c.y_c), h_c=tile(c.h_c), phi=rec["phi"][0], phi_c=rec["phi_c"][0],
-                 hdot_c=rec["hdot_c"][0], delta_A=rec["delta_A"][0], delta_C=rec["delta_C"][0],
-                 u_m_roll=rec["u_m_roll"][0], u_m_heave=rec["u_m_heave"][0])
-    print(f"{cfg.name}: status {summ['status']} (linear stable: {lin['stable']}, unstable fraction "
-          f"{sv['unstable_fraction']:.2f}); RMS tracking error y {summ['rms_error_ft']['y']}, h {summ['rms_error_ft']['h']} ft")
+        write_npz(out / "records.npz", dict(
+            time=rec["time"], y=rec["y"][0], h=rec["h"][0], y_des=tile(c.y_des), h_des=tile(c.h_des), y_c=tile(c.y_c),
+            h_c=tile(c.h_c), phi=rec["phi"][0], phi_c=rec["phi_c"][0], hdot_c=rec["hdot_c"][0],
+            delta_A=rec["delta_A"][0], delta_C=rec["delta_C"][0], u_m_roll=rec["u_m_roll"][0],
+            u_m_heave=rec["u_m_heave"][0]))
+    f3 = lambda v: "-" if v is None else f"{v:.3f}"
+    ci = "" if s.metric_ci_low is None else f" [95% CI {f3(s.metric_ci_low)}, {f3(s.metric_ci_high)}]"
+    print(f"{cfg.name}: status {s.status} (linear stable: {s.linear_stable}, unstable fraction "
+          f"{s.unstable_fraction:.2f}); RMS tracking error y {f3(row['rms_error_y_ft'])}, h {f3(row['rms_error_h_ft'])} ft")
+    print(f"  metric {f3(s.metric)} (roll {f3(s.metric_roll)}, heave {f3(s.metric_heave)}), metric_mean "
+          f"{f3(s.metric_mean)}{ci}; noise floors {f3(s.noise_floor)} / {f3(s.noise_floor_mean)}")
     print(f"wrote {out / 'summary.json'}" + (f" and {out / 'records.npz'}" if args.records else ""))
     return 0
-
 
 def cmd_reproduce(args) -> int:
     from pathlib import Path

@@ -269,11 +269,9 @@ def config_from_dict(d: dict, *, where: str = "config") -> SimConfig:
         for ax, txt in mo.items():
             if ax not in AXES:
                 raise ValueError(f"{where}.motion_overrides.{ax}: unknown axis; expected one of {AXES}")
-            from .model.notation import parse
-            try:
-                parse(txt)
-            except ValueError as exc:
-                raise ValueError(f"{where}.motion_overrides.{ax}: {exc}") from None
+            if not isinstance(txt, str):
+                raise ValueError(f"{where}.motion_overrides.{ax}: expected a transfer-function shorthand string, "
+                                 f"got {txt!r}")
         start["motion_overrides"] = tuple(sorted(mo.items()))
     for k, v in d.items():
         if k not in _FIELD_TYPES or k == "dvar":

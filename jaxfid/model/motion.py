@@ -55,5 +55,10 @@ def motion_filter(kind: str, axis: str, overrides: dict | None = None) -> contro
     check_kind(kind)
     if axis not in AXES:
         raise ValueError(f"motion: unknown axis {axis!r}; expected one of {AXES}")
-    text = (overrides or {}).get(axis, TABLE1[kind][axis])
-    return parse(text)
+    over = (overrides or {})
+    text = over.get(axis, TABLE1[kind][axis])
+    try:
+        return parse(text)
+    except ValueError as exc:  # the shorthand is checked where it is read (config imports no model code)
+        where = f"motion_overrides.{axis}" if axis in over else f"motion {kind!r}, axis {axis}"
+        raise ValueError(f"{where}: {exc}") from None

@@ -1035,3 +1035,32 @@ def mirror_comparison(rows, a: str = "del_m", b: str = "del_v") -> dict:
         out["mean_metric_mean_gain"] = float(np.mean(gains_m))
         out["metric_mean_visual_lead_better"] = int(np.sum(np.array(gains_m) > 0))
     return out
+
+
+# -- one configuration, in memory ---------------------------------------------------------
+def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bool = False, progress=None):
+    """Every metric column of ``table3.csv`` for one configuration, in memory: the
+    configuration, its nominal on the same seeds (``metric``) and the nominal's
+    independent ensemble on seeds ``+ NOMINAL_B_OFFSET`` (``metric_mean``, the floors),
+    as a study of one point would run them.
+
+    ``config``: a :class:`~jaxfid.config.SimConfig`, a Table 3 name or a configuration
+    file; ``seeds``: a count (seeds 0..N-1) or an array of seeds.  Returns
+    ``(ConfigSummary, RolloutResult)`` (the result's leading axis: configuration, its
+    nominal, the independent nominal).
+    """
+    from ..estimate.summary import summarize
+    from .engine import simulate
+
+    cfg = config if isinstance(config, SimConfig) else load_config(config)
+    s = np.arange(int(seeds)) if np.ndim(seeds) == 0 else np.asarray(seeds, dtype=np.int64)
+    if s.size < 2:
+        raise ValueError(f"seeds: at least 2 are needed for the ensemble metric, got {s.size}")
+    if s.min() < 0 or s.max() >= MAX_SEED:
+        raise ValueError(f"seeds must lie in [0, {MAX_SEED}) (the independent nominal ensemble starts at "
+                         f"{NOMINAL_B_OFFSET}), got {s.min()}..{s.max()}")
+    nom = _nominal_for(cfg)
+    r = simulate([cfg, replace(nom, name="nominal"), replace(nom, name="nominal_B")], [s, s, s + NOMINAL_B_OFFSET],
+                 dtype=dtype, records=records, progress=progress)
+    summ = summarize(r, [0], 1, 2, **({} if band is None else {"band": tuple(band)}))[0]
+    return summ, r
