@@ -377,6 +377,13 @@ def _remnant_common(p):
                    help="half-overlapping Welch segments per seed [R]")
 
 
+def _processes_args(p):
+    g = p.add_argument_group("several processes or hosts (jax.distributed; docs/sweeps.md)")
+    g.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (or JAXFID_COORDINATOR)")
+    g.add_argument("--num-processes", type=int, default=None, help="processes in the run (or JAXFID_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index (or JAXFID_PROCESS_ID)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .studies.calibrate import DEFAULT_BAND, OPTIMIZERS, SHIPPED
@@ -413,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run length, s, for every configuration (default: SimConfig's, 60 s after the lead-in)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 12-20")
     p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
+    _processes_args(p)
     p.set_defaults(func=cmd_reproduce)
     p = add("figures", "run the studies every figure needs (resumable), then draw them")
     p.add_argument("--out", default=None, help="figure folder (default: figures; with --quick results/figures_quick)")
@@ -427,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("study", help="study file (TOML) or a built-in study's name (table3, delays, dvar)")
     p.add_argument("--out", required=True, help="output directory (rerun with the same one to continue)")
     p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
+    _processes_args(p)
     p.set_defaults(func=cmd_sweep)
     p = add("plot", "map (two parameters) or line (one) of a finished study")
     p.add_argument("dir", help="a study's output directory")
@@ -469,9 +478,10 @@ def main(argv=None) -> int:
         from .runtime import configure, configured
 
         if configured() is None:  # before jax starts: XLA flags and host devices (--devices, default one per core)
-            configure(devices=getattr(args, "devices", None))
+            configure(devices=getattr(args, "devices", None), coordinator=getattr(args, "coordinator", None),
+                      num_processes=getattr(args, "num_processes", None), process_id=getattr(args, "process_id", None))
         return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (ValueError, KeyError, FileNotFoundError, RuntimeError) as exc:
         print(f"jaxfid {args.cmd}: error: {exc}", file=sys.stderr)
         return 2
 

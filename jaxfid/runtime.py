@@ -139,6 +139,7 @@ def compile_seconds() -> float:
 
 
 def configure(*, x64: bool = True, cpu_codegen: bool = True, threefry: bool = True, devices: int | None = None,
+              coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
               verbose: bool = False) -> dict:
     """Set jaxfid's process-wide choices; returns (and with ``verbose`` prints) what it did.
 
@@ -153,6 +154,12 @@ def configure(*, x64: bool = True, cpu_codegen: bool = True, threefry: bool = Tr
     devices : int, optional
         CPU host devices (default: one per core, ``os.cpu_count()``); must be >= 1.  Only
         before jax starts; afterwards whatever jax has is used, with a note.
+    coordinator, num_processes, process_id : optional
+        Join a multi-process run (``jax.distributed.initialize``): the coordinator's
+        ``host:port``, the number of processes and this one's index (default: the
+        environment variables ``JAXFID_COORDINATOR``, ``JAXFID_NUM_PROCESSES``,
+        ``JAXFID_PROCESS_ID``; none set: one process).  Each process runs its share of a
+        study's chunks on its own local devices (:func:`jaxfid.studies.study.run_study`).
 
     A second call changes only what can still change (x64) and returns the combined record.
     """
@@ -164,7 +171,17 @@ def configure(*, x64: bool = True, cpu_codegen: bool = True, threefry: bool = Tr
             warnings.warn(f"jaxfid: devices = {devices} is more than this machine's {ncpu} cores; "
                           f"the extra devices share cores and run no faster", stacklevel=2)
     did = dict(_STATE) if _STATE else {"xla_flags_added": [], "host_devices": None, "threefry_unrolled": False,
-                                       "compile_listener": False}
+                                       "compile_listener": False, "processes": None}
+    coordinator = coordinator or os.environ.get("JAXFID_COORDINATOR") or None
+    if coordinator is not None and did["processes"] is None:
+        try:
+            num_processes = int(num_processes if num_processes is not None else os.environ["JAXFID_NUM_PROCESSES"])
+            process_id = int(process_id if process_id is not None else os.environ["JAXFID_PROCESS_ID"])
+        except (KeyError, ValueError):
+            raise ValueError("a multi-process run needs the number of processes and this process's id "
+                             "(--num-processes/--process-id or JAXFID_NUM_PROCESSES/JAXFID_PROCESS_ID)") from None
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise ValueError(f"process_id must be in [0, num_processes = {num_processes}), got {process_id}")
     started = backend_started()
     if cpu_codegen and not started:
         did["xla_flags_added"] = did["xla_flags_added"] + set_cpu_codegen()
@@ -176,6 +193,9 @@ def configure(*, x64: bool = True, cpu_codegen: bool = True, threefry: bool = Tr
         did["note"] = "jax had started already: XLA flags and host devices unchanged"
     import jax
 
+    if coordinator is not None and did["processes"] is None:
+        jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+        did["processes"] = {"coordinator": coordinator, "count": num_processes, "index": process_id}
     jax.config.update("jax_enable_x64", bool(x64))
     did["x64"] = bool(x64)
     if threefry and not did["threefry_unrolled"]:

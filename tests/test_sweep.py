@@ -278,3 +278,32 @@ def test_outputs_with_complex64_dfts_match(tiny_run, tmp_path, monkeypatch):
     for k in ("metric", "metric_mean", "metric_ci_low", "metric_ci_high", "hqsf"):
         np.testing.assert_allclose(b[k], a[k], rtol=1e-5, equal_nan=True, err_msg=k)
     assert np.array_equal(a["stable"], b["stable"])
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_same_results(tiny_run, tmp_path):
+    """The same study run as two local CPU processes (jax.distributed on a free loopback
+    port, each on its own device, disjoint shares of the chunks into one folder, process 0
+    writing) gives a results.csv byte-identical to one process's (the fixture's run)."""
+    study, ref_dir, _ = tiny_run
+    out = tmp_path / "out"
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_", "JAXFID_"))}
+    env["MPLBACKEND"] = "Agg"
+    cmd = lambda i: [sys.executable, "-m", "jaxfid.cli", "sweep", str(study), "--out", str(out), "--devices", "1",
+                     "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)]
+    procs = [subprocess.Popen(cmd(i), env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e.decode()[-3000:]
+    log1 = outs[1][1].decode()
+    assert "process 1 of 2: 3 chunks" in log1, log1[-2000:]
+    assert (out / "results.csv").read_bytes() == (ref_dir / "results.csv").read_bytes()

@@ -690,17 +690,36 @@ def _processes() -> tuple:
     return int(jax.process_index()), int(jax.process_count())
 
 
+_BARRIERS = [0]
+
+
 def _barrier(name: str, timeout_s: float):
+    """Wait until every process of a multi-process run arrives (no-op for one process).
+
+    jax's distributed client's barrier (``multihost_utils.sync_global_devices`` has no
+    timeout and needs cross-process collectives): each process first records its arrival
+    under a key, so that a timeout can name the processes that never came."""
     import jax
 
-    if jax.process_count() < 2:
+    pc = jax.process_count()
+    if pc < 2:
         return
-    from jax.experimental import multihost_utils
+    from jax._src import distributed
 
+    client = distributed.global_state.client
+    _BARRIERS[0] += 1
+    tag = f"jaxfid-{name}-{_BARRIERS[0]}"
+    client.key_value_set(f"{tag}/{jax.process_index()}", "arrived")
     try:
-        multihost_utils.sync_global_devices(name)
-    except Exception as exc:  # noqa: BLE001 - name the wait, not jax's internals
-        raise RuntimeError(f"study: barrier {name!r}: a process did not arrive ({exc})") from None
+        client.wait_at_barrier(tag, int(timeout_s * 1000))
+    except Exception as exc:  # noqa: BLE001 - name the missing processes instead
+        try:
+            here = {int(k.rsplit("/", 1)[1]) for k, _ in client.key_value_dir_get(f"{tag}/")}
+        except Exception:  # noqa: BLE001
+            here = set()
+        missing = sorted(set(range(pc)) - here)
+        raise RuntimeError(f"study: process(es) {missing or '?'} of {pc} did not reach the barrier {name!r} within "
+                           f"{timeout_s:g} s ({type(exc).__name__}); finished chunks are kept, rerun to continue") from None
 
 
 def prepare_folder(study: Study, out: Path) -> Path:
@@ -724,7 +743,8 @@ def prepare_folder(study: Study, out: Path) -> Path:
     return cdir
 
 
-def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = None) -> dict:
+def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = None,
+              barrier_timeout_s: float = BARRIER_TIMEOUT_S) -> dict:
     """Run (or continue) a study in ``out_dir`` and write its results.
 
     Parameters
@@ -740,6 +760,8 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
         Receives the progress line (chunks done, seeds per second, time left) and notes.
     devices : int, optional
         Use the first ``devices`` local devices (default: all).
+    barrier_timeout_s : float
+        How long the processes of a multi-process run wait for each other.
 
     Returns
     -------
@@ -754,7 +776,7 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     pi, pc = _processes()
     if pi == 0:
         cdir = prepare_folder(study, out)
-    _barrier("jaxfid-study-folder", BARRIER_TIMEOUT_S)
+    _barrier("study-folder", barrier_timeout_s)
     cdir = out / "chunks"
     if pi != 0 and _read_hash(out / "study.toml") != study.hash:
         raise ValueError(f"{out} holds a different study; process {pi} refuses it")
@@ -806,7 +828,7 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
               for ch in todo]
     timing_engine = execute(chunks, dtype=study.dtype, save=save, done=done, devices=devices) if chunks else {}
     t_chunks = time.perf_counter() - t0
-    _barrier("jaxfid-study-chunks", BARRIER_TIMEOUT_S)
+    _barrier("study-chunks", barrier_timeout_s)
     timing = {"wall_s": None, "chunks_s": t_chunks, "chunks_computed": len(todo), "chunks_skipped": skipped,
               "trajectories_computed": state["traj"], **{k: v for k, v in timing_engine.items()}}
     if pi != 0:
