@@ -52,7 +52,7 @@ def cmd_loops(args) -> int:
     return 0
 
 
-def _progress(label):
+def _progress(label, unit="seeds"):
     import time
 
     t0 = time.perf_counter()
@@ -61,9 +61,31 @@ def _progress(label):
         el = time.perf_counter() - t0
         rate = done / el if el > 0 else 0.0
         left = (total - done) / rate if rate > 0 else float("nan")
-        print(f"  {label}: {done}/{total} seeds, {el:.1f} s elapsed, ~{left:.0f} s left", file=sys.stderr, flush=True)
+        print(f"  {label}: {done}/{total} {unit}, {el:.1f} s elapsed, ~{left:.0f} s left", file=sys.stderr, flush=True)
 
     return cb
+
+
+def _refuse_other_settings(path, settings: dict, force: bool, files) -> None:
+    """A folder holding results of other settings is refused unless ``--force`` (the
+    same settings: overwritten, as a rerun)."""
+    import json as _json
+
+    from .studies.store import clear_results
+
+    if not path.is_file():
+        return
+    try:
+        old = _json.loads(path.read_text())
+    except (OSError, ValueError):
+        old = {}
+    if all(old.get(k) == v for k, v in settings.items()):
+        return
+    if not force:
+        diff = [k for k, v in settings.items() if old.get(k) != v]
+        raise ValueError(f"{path.parent} holds results of other settings ({', '.join(diff)} differ); use another --out "
+                         f"folder or --force to replace them")
+    clear_results(path.parent, files)
 
 
 def cmd_simulate(args) -> int:
@@ -77,7 +99,7 @@ def cmd_simulate(args) -> int:
 
     from .config import config_to_dict, load_config
     from .estimate.stability import simulated_verdict
-    from .studies.store import versions, write_json, write_npz
+    from .studies.store import check_memory, check_out_dir, versions, write_json, write_npz
     from .studies.study import evaluate
 
     cfg = load_config(args.config)
@@ -87,9 +109,14 @@ def cmd_simulate(args) -> int:
         cfg = replace(cfg, cues=False)
     if args.seeds < 2:
         raise ValueError(f"--seeds must be >= 2 (the ensemble metric needs two), got {args.seeds}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(args.out)
     seeds = np.arange(args.seeds)
+    settings = {"config": config_to_dict(cfg), "seeds": seeds.tolist(), "dtype": args.dtype}
+    _refuse_other_settings(out / "summary.json", settings, args.force, ("summary.json", "records.npz"))
+    from .studies.engine import memory_estimate
+
+    check_memory(memory_estimate(3, seeds.size, cfg.steps, records=args.records, dtype=args.dtype)["total_bytes"],
+                 max_memory_mb=args.max_memory, what=f"simulate {cfg.name!r}")
     s, r = evaluate(cfg, seeds, dtype=args.dtype, records=args.records, progress=_progress(cfg.name))
     sv = simulated_verdict(r.alive[0], r.env[0], cfg)
     ok = r.alive[0] & ~sv["diverged"]
@@ -135,14 +162,16 @@ def cmd_reproduce(args) -> int:
     from .studies.engine import memory_note
     from .studies.table3 import format_table3, nominal_records, reproduce, table3_study, write_nominal_records
 
-    out = Path(args.out)
+    from .studies.store import check_out_dir
+
+    out = check_out_dir(args.out)
     study = table3_study(args.seeds, dtype=args.dtype, chunk=args.chunk, duration=args.duration)
     print(f"jaxfid reproduce: Table 3, {args.seeds} seeds per configuration, {args.dtype}; writing to {out}", flush=True)
     print(memory_note(len(set(study.configs)) + 1, args.seeds, study.base.steps, dtype=args.dtype, chunk=study.seeds_per_chunk),
           flush=True)
     try:
-        res = reproduce(out, study=study, progress=_progress("table 3 (14 configurations + independent nominal)"),
-                        devices=args.devices)
+        res = reproduce(out, study=study, progress=_progress("table 3 (14 configurations + independent nominal)", "chunks"),
+                        devices=args.devices, force=args.force, max_memory_mb=args.max_memory)
     except KeyboardInterrupt:
         print(f"jaxfid reproduce: interrupted; finished chunks are kept in {out / 'chunks'}. "
               f"Rerun the same command to continue.", file=sys.stderr)
@@ -186,7 +215,9 @@ def cmd_figures(args) -> int:
     from .studies.study import builtin_study, resolve_study, run_study
     from .studies.table3 import nominal_records, reproduce, table3_study, write_nominal_records
 
-    out = Path(args.out if args.out is not None else ("results/figures_quick" if args.quick else "figures"))
+    from .studies.store import check_out_dir
+
+    out = check_out_dir(args.out if args.out is not None else ("results/figures_quick" if args.quick else "figures"))
     tmp = tempfile.TemporaryDirectory() if args.quick and args.results is None else None
     res_dir = Path(tmp.name if tmp else (args.results or "results"))
     log = lambda s: print(s, file=sys.stderr, flush=True)
@@ -194,7 +225,7 @@ def cmd_figures(args) -> int:
     duration = 8.0 if args.quick else None
     paths = []
     t3 = res_dir / ("table3_quick" if args.quick else f"table3_figures_{seeds}")
-    reproduce(t3, study=table3_study(max(2, seeds), duration=duration), progress=_progress("table 3"))
+    reproduce(t3, study=table3_study(max(2, seeds), duration=duration), progress=_progress("table 3", "chunks"))
     write_nominal_records(nominal_records(duration=duration), t3)
     paths += table3_figures(t3, out)
     rd = res_dir / "remnant_figures"
@@ -223,7 +254,8 @@ def cmd_sweep(args) -> int:
 
     log = lambda s: print(s, file=sys.stderr, flush=True)
     try:
-        res = run_study(args.study, args.out, log=log, devices=args.devices)
+        res = run_study(args.study, args.out, log=log, devices=args.devices, force=args.force,
+                        max_memory_mb=args.max_memory)
     except KeyboardInterrupt:
         print(f"jaxfid sweep: interrupted; finished chunks are kept in {Path(args.out) / 'chunks'}. "
               f"Rerun the same command to continue.", file=sys.stderr)
@@ -251,6 +283,13 @@ def cmd_plot(args) -> int:
             fix[k] = float(v)
         except ValueError:
             fix[k] = v
+    if args.out is not None:
+        from pathlib import Path
+
+        from .studies.store import check_out_dir
+
+        o = Path(args.out)
+        check_out_dir(o if o.is_dir() else (o.parent if str(o.parent) else Path(".")))
     p = plot_study(args.dir, x=args.x, y=args.y, metric=args.metric, out=args.out, fix=fix)
     print(f"wrote {p}")
     study, rows = read_results(args.dir)
@@ -284,6 +323,9 @@ def cmd_remnant(args) -> int:
     from .studies.calibrate import seed_range, write_reference
     from .studies.remnant import RemnantModel, check_positive
 
+    from .studies.store import check_out_dir
+
+    check_out_dir(args.out)
     dvar = check_positive("--dvar", args.dvar)
     task = _task_from_args(args, dvar=dvar)
     seeds = seed_range(args.seeds, args.seed_start)
@@ -332,6 +374,9 @@ def cmd_calibrate(args) -> int:
     from .studies.remnant import RemnantModel
     from .studies.store import write_npz, write_text
 
+    from .studies.store import check_out_dir
+
+    check_out_dir(args.out)
     ref = resolve_reference(args.reference)
     task = _task_from_args(args)
     model = RemnantModel(task)
@@ -408,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="keep the holds, set dvar to 0")
     p.add_argument("--no-cues", action="store_true", help="remove the visual cue models entirely")
     p.add_argument("--records", action="store_true", help="also write records.npz (full time histories)")
+    p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
+    p.add_argument("--max-memory", type=float, default=None, metavar="MB",
+                   help="refuse a job estimated above this (default: the machine's available memory)")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
     p.set_defaults(func=cmd_simulate)
@@ -419,6 +467,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None,
                    help="run length, s, for every configuration (default: SimConfig's, 60 s after the lead-in)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 12-20")
+    p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
+    p.add_argument("--max-memory", type=float, default=None, metavar="MB",
+                   help="refuse a job estimated above this (default: the machine's available memory)")
     p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
     _processes_args(p)
     p.set_defaults(func=cmd_reproduce)
@@ -434,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("sweep", "run (or continue) a study: a grid of configurations x seeds in resumable chunks (docs/sweeps.md)")
     p.add_argument("study", help="study file (TOML) or a built-in study's name (table3, delays, dvar)")
     p.add_argument("--out", required=True, help="output directory (rerun with the same one to continue)")
+    p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
+    p.add_argument("--max-memory", type=float, default=None, metavar="MB",
+                   help="refuse a job estimated above this (default: the machine's available memory)")
     p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
     _processes_args(p)
     p.set_defaults(func=cmd_sweep)

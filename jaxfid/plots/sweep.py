@@ -44,15 +44,26 @@ def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: s
     for k, v in (("x", x), ("y", y)):
         if v is not None and v not in names:
             raise ValueError(f"plot: --{k} {v!r} is not a swept parameter of this study ({names})")
+    if x is not None and x == y:
+        raise ValueError(f"plot: --x and --y are both {x!r}; give two different swept parameters")
     fix = dict(fix or {})
-    for k in fix:
+    pvals = dict(study.parameters)
+    for k, v in fix.items():
         if k not in names:
             raise ValueError(f"plot: --fix {k}: not a swept parameter ({names})")
-    pvals = dict(study.parameters)
+        if k in (x, y):
+            raise ValueError(f"plot: --fix {k}: it is also an axis; fix another parameter")
+        if not any(_same(v if not _is_num(pv) else float(v), pv) for pv in pvals[k]):
+            raise ValueError(f"plot: --fix {k}={v}: not a value of the study (swept: {list(pvals[k])})")
     is_num = lambda n: all(_is_num(v) for v in pvals[n])
     series = None
+    free = [n for n in names if n not in fix]  # parameters left to draw against
     if study.grid == "zip" or len(names) == 1:
         two_d, x, y = False, x or names[0], None
+    elif len(free) == 1:
+        if y is not None:
+            raise ValueError(f"plot: --y {y}: every other swept parameter is fixed; a 1-D cut has no y axis")
+        two_d, x, y = False, x or free[0], None  # a 1-D cut at the fixed values
     else:
         x = x or (y and next(n for n in names if n != y)) or names[0]
         y = y or next(n for n in names if n != x)
@@ -86,6 +97,8 @@ def plot_study(out_dir, *, x: str | None = None, y: str | None = None, metric: s
     if not title:
         head += " — " + ", ".join(bits)
     outp = Path(out) if out else Path(out_dir) / ("map.png" if two_d else "line.png")
+    if outp.is_dir():
+        outp = outp / ("map.png" if two_d else "line.png")
     if two_d:
         xs = sorted({r[x] for r in sel}, key=_sortkey)
         ys = sorted({r[y] for r in sel}, key=_sortkey)

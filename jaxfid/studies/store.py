@@ -152,3 +152,76 @@ def versions() -> dict:
     return {"jaxfid": __version__, "python": sys.version.split()[0], "jax": jax.__version__, "numpy": np.__version__,
             "scipy": scipy.__version__, "control": control.__version__, "platform": platform.platform(),
             "jax_backend": jax.default_backend()}
+
+
+def check_out_dir(path, *, option: str = "--out") -> Path:
+    """``path`` as an output folder, checked before any work: refused (one line naming it)
+    when it is an existing file, cannot be created, or is not writable."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {path}: is an existing file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (PermissionError, FileExistsError, NotADirectoryError, OSError) as exc:
+        raise ValueError(f"{option} {path}: cannot create the folder ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: the folder is not writable")
+    return path
+
+
+def clear_results(path, names) -> None:
+    """Remove jaxfid's files ``names`` and its ``chunks`` folder from ``path`` (``--force``)."""
+    import shutil
+
+    path = Path(path)
+    for n in names:
+        f = path / n
+        if f.is_file():
+            f.unlink()
+    if (path / "chunks").is_dir():
+        shutil.rmtree(path / "chunks")
+
+
+def available_memory_bytes() -> int | None:
+    """The smaller of the system's available memory (``MemAvailable``) and this process's
+    cgroup limit (v2 ``memory.max`` or v1 ``memory.limit_in_bytes``), or None if unknown."""
+    vals = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                vals.append(int(line.split()[1]) * 1024)
+    except OSError:
+        pass
+    for f in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            s = Path(f).read_text().strip()
+        except OSError:
+            continue
+        if s.isdigit() and int(s) < 2**60:
+            try:
+                cur = Path(f.replace("memory.max", "memory.current").replace("limit_in_bytes", "usage_in_bytes"))
+                used = int(cur.read_text().strip())
+            except (OSError, ValueError):
+                used = 0
+            vals.append(max(0, int(s) - used))
+    return min(vals) if vals else None
+
+
+#: bytes of an interpreter with jax loaded, added to every estimate when it is checked
+INTERPRETER_BYTES = 512 * 2**20
+
+
+def check_memory(estimate_bytes: int, *, max_memory_mb: float | None = None, what: str = "this job") -> None:
+    """Refuse a job whose estimated memory (plus :data:`INTERPRETER_BYTES`) exceeds the
+    limit: ``max_memory_mb`` (``--max-memory``) or :func:`available_memory_bytes`."""
+    limit = None if max_memory_mb is None else float(max_memory_mb) * 2**20
+    src = "--max-memory"
+    if limit is None:
+        limit, src = available_memory_bytes(), "available memory (MemAvailable / cgroup limit)"
+    if limit is None:
+        return
+    need = int(estimate_bytes) + INTERPRETER_BYTES
+    if need > limit:
+        raise ValueError(f"{what} needs about {need / 2**20:.0f} MB (estimate, with {INTERPRETER_BYTES // 2**20} MB for "
+                         f"Python and JAX), more than the {limit / 2**20:.0f} MB of {src}; use fewer seeds or "
+                         f"configurations, or --max-memory to set the limit")

@@ -74,7 +74,7 @@ import numpy as np
 
 from ..config import CHANNELS, METRIC_OMEGA, TABLE3, SimConfig, config_from_dict, config_to_dict, load_config, table3_config
 from ..model.motion import AXES, TABLE1
-from .store import RESULT_COLUMNS, cell, chunk_done, csv_text, load_chunk, save_chunk, versions, write_npz, write_text
+from .store import RESULT_COLUMNS, cell, check_memory, chunk_done, csv_text, load_chunk, save_chunk, versions, write_npz, write_text
 
 __all__ = ["Study", "load_study", "resolve_study", "run_study", "read_results", "mirror_comparison", "study_toml",
            "builtin_study", "BUILTIN_STUDIES", "PARAMETER_NAMES", "NOMINAL_B_OFFSET", "MAX_SEED"]
@@ -722,18 +722,42 @@ def _barrier(name: str, timeout_s: float):
                            f"{timeout_s:g} s ({type(exc).__name__}); finished chunks are kept, rerun to continue") from None
 
 
-def prepare_folder(study: Study, out: Path) -> Path:
-    """Check ``out`` against ``study`` (refuse a folder of another study) and lay it out."""
+#: the files a study (and Table 3) writes in its folder; ``force`` removes them
+RESULT_FILES = ("study.toml", "results.csv", "results.npz", "versions.json", "table3.csv", "table3.json",
+                "table3_hqsf.npz", "nominal_records.npz")
+
+
+def study_memory_bytes(study: Study) -> int:
+    """What a study holds at most (:func:`jaxfid.studies.engine.memory_estimate`): every
+    run's per-seed results while its outputs are gathered, and one chunk's working set."""
+    from .engine import memory_estimate
+
+    n_runs = len(_plan(study).runs)
+    return memory_estimate(n_runs, study.seeds.size, study.base.steps, chunk=study.seeds_per_chunk,
+                           dtype=study.dtype)["total_bytes"]
+
+
+def prepare_folder(study: Study, out: Path, *, force: bool = False) -> Path:
+    """Check ``out`` against ``study`` (refuse a folder of another study, or with
+    ``force`` clear it) and lay it out."""
+    from .store import check_out_dir, clear_results
+
+    check_out_dir(out)
     p_study = out / "study.toml"
     cdir = out / "chunks"
     if p_study.exists():
         old = _read_hash(p_study)
         if old != study.hash:
-            raise ValueError(f"{out} holds a different study (hash {old}; this study resolves to {study.hash}): "
-                             f"the results would be mixed. Use another --out directory, or delete {out} to start over")
+            if not force:
+                raise ValueError(f"{out} holds a different study (hash {old}; this study resolves to {study.hash}): "
+                                 f"the results would be mixed. Use another --out directory, --force to replace "
+                                 f"them, or delete {out} to start over")
+            clear_results(out, RESULT_FILES)
     elif cdir.is_dir() and any(cdir.iterdir()):
-        raise ValueError(f"{out}/chunks holds chunk files but {p_study} is missing; refusing to mix studies. "
-                         f"Use another --out directory, or delete {out}")
+        if not force:
+            raise ValueError(f"{out}/chunks holds chunk files but {p_study} is missing; refusing to mix studies. "
+                             f"Use another --out directory, --force, or delete {out}")
+        clear_results(out, RESULT_FILES)
     out.mkdir(parents=True, exist_ok=True)
     cdir.mkdir(exist_ok=True)
     if not p_study.exists():
@@ -744,7 +768,7 @@ def prepare_folder(study: Study, out: Path) -> Path:
 
 
 def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = None,
-              barrier_timeout_s: float = BARRIER_TIMEOUT_S) -> dict:
+              barrier_timeout_s: float = BARRIER_TIMEOUT_S, force: bool = False, max_memory_mb: float | None = None) -> dict:
     """Run (or continue) a study in ``out_dir`` and write its results.
 
     Parameters
@@ -762,6 +786,11 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
         Use the first ``devices`` local devices (default: all).
     barrier_timeout_s : float
         How long the processes of a multi-process run wait for each other.
+    force : bool
+        Replace the results of a different study in ``out_dir`` instead of refusing.
+    max_memory_mb : float, optional
+        Refuse the study when its memory estimate exceeds this (default: the machine's
+        available memory, :func:`jaxfid.studies.store.available_memory_bytes`).
 
     Returns
     -------
@@ -773,9 +802,10 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
 
     study = as_study(study)
     out = Path(out_dir)
+    check_memory(study_memory_bytes(study), max_memory_mb=max_memory_mb, what=f"study {study.name!r}")
     pi, pc = _processes()
     if pi == 0:
-        cdir = prepare_folder(study, out)
+        cdir = prepare_folder(study, out, force=force)
     _barrier("study-folder", barrier_timeout_s)
     cdir = out / "chunks"
     if pi != 0 and _read_hash(out / "study.toml") != study.hash:

@@ -67,14 +67,15 @@ def _rows(study, summaries) -> list[dict]:
 
 
 def reproduce(out_dir, seeds: int = DEFAULT_SEEDS, *, study=None, dtype: str = "float64", chunk: int | None = None,
-              duration: float | None = None, progress=None, log=None, devices: int | None = None) -> dict:
+              duration: float | None = None, progress=None, log=None, devices: int | None = None, force: bool = False,
+              max_memory_mb: float | None = None) -> dict:
     """Run Table 3 (resumable in ``out_dir``) and write its files; returns the result
     (``rows``, ``omega``, the HQSFs, ``settings``, ``timing``, ``versions``, ``paths``)."""
     study = as_study(study) if study is not None else table3_study(seeds, dtype=dtype, chunk=chunk, duration=duration)
     if "config" not in study.names:
         raise ValueError("reproduce: the study must vary 'config' over Table 3 presets")
     out = Path(out_dir)
-    r = run_study(study, out, progress=progress, log=log, devices=devices)
+    r = run_study(study, out, progress=progress, log=log, devices=devices, force=force, max_memory_mb=max_memory_mb)
     if not r["rows"]:  # a process other than 0: process 0 writes
         return {"rows": [], "paths": []}
     om = np.asarray(METRIC_OMEGA)
