@@ -25,6 +25,7 @@ compiled rollout; the :class:`Layout` (shapes, orders) is static.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -41,7 +42,7 @@ from dataclasses import replace
 
 __all__ = ["OUT_SIGNALS", "EXT_SIGNALS", "Layout", "DiscreteSystem", "DiscreteModel", "build_discrete",
            "pilot_for", "stack_systems", "step_structure", "zoh", "commands_for", "Problem", "prepare",
-           "same_layout_fields"]
+           "same_layout_fields", "cue_record_signals"]
 
 #: Signals the rollout reads every step (reductions and records).
 OUT_SIGNALS = ("phi_c", "hdot_c", "u_m_roll", "u_m_heave", "y", "h", "phi", "delta_A", "delta_C", "phi_e", "hdot_e")
@@ -101,7 +102,9 @@ class DiscreteSystem(NamedTuple):
     """Arrays of one (or, stacked, several) discrete systems.
 
     ``[x, u] @ M = [x_next, wf_in_next, rf_in, outputs]``; ``[x, u] @ Mh[l]`` are the
-    inputs of the holds of level l.
+    inputs of the holds of level l; ``[x, u] @ Mrec`` are the record-only signals of a
+    step (:func:`cue_record_signals`: each hold's input, the cued error, then each cue's
+    output x_hat = x_h + F(x_h r)), read by the rollout only when asked for records.
     """
 
     M: np.ndarray
@@ -110,6 +113,14 @@ class DiscreteSystem(NamedTuple):
     n_rf: np.ndarray  # steps per read-first line (>= 1)
     dvar: np.ndarray  # per hold
     Cw: np.ndarray | None = None  # (n_wf, n): write-first line inputs C_w x (no feedthrough)
+    Mrec: np.ndarray | None = None  # (n + m, 2 n_hold): cued errors, then cue outputs
+
+
+def cue_record_signals(lay: Layout) -> tuple:
+    """Names of the record-only signals (the columns of ``DiscreteSystem.Mrec``): each
+    hold's cued error (``phi_e``, ...), then each cue's output (``phi_e_hat``, ...)."""
+    names = tuple(CHANNELS[c] for c in lay.hold_channels)
+    return names + tuple(s + "_hat" for s in names)
 
 
 def zoh(A: np.ndarray, B: np.ndarray, dt: float):
@@ -152,6 +163,8 @@ class DiscreteModel:
     n_wf: np.ndarray
     n_rf: np.ndarray
     dvar: np.ndarray
+    #: per hold, the row of its cue's output x_hat (``phi_e_hat``, ...)
+    cue_out_rows: list = dataclasses.field(default_factory=list)
 
     def system(self, n_pad: int | None = None, L_wf: int | None = None, L_rf: int | None = None) -> DiscreteSystem:
         """Fused arrays, states zero-padded to ``n_pad`` (padded states stay zero)."""
@@ -190,7 +203,13 @@ class DiscreteModel:
             Mh.append(np.vstack([t, self.D[rows].T]))
         Cwp = np.zeros((lay.n_wf, N))
         Cwp[:, :n] = Cw
-        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy(), Cwp)
+        rows = list(self.hold_in_rows) + list(self.cue_out_rows)
+        if len(rows) != 2 * lay.n_hold:
+            raise ValueError("discrete: the model has no cue output rows (build it with build_discrete)")
+        t = np.zeros((N, len(rows)))
+        t[:n] = self.C[rows].T
+        Mrec = np.vstack([t, self.D[rows].T])
+        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy(), Cwp, Mrec)
 
 
 def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> DiscreteModel:
@@ -224,6 +243,8 @@ def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> Discrete
     nh = len(holds)
     _, _, s_held, s_mult, _ = Layout(0, tuple(p.name for p in wf), tuple(p.name for p in rf), (0,) * nh, (), 1).u_slices()
     hold_in_rows = [core.index(h.input) for h in holds]
+    cue_output = {c.name: c.output for c in net.cues}
+    cue_out_rows = [core.index(cue_output[h.param]) for h in holds]
     dep = np.zeros((nh, nh), bool)
     for i, r in enumerate(hold_in_rows):
         dep[i] = (np.abs(D[r, s_held]) > 0) | (np.abs(D[r, s_mult]) > 0)
@@ -245,7 +266,7 @@ def build_discrete(cfg: SimConfig, pilot: PilotParams | None = None) -> Discrete
     return DiscreteModel(
         cfg, layout, Ad, Bd, core.C, D, core.signals,
         [core.index(p.input) for p in wf], [core.index(p.input) for p in rf], hold_in_rows,
-        [core.index(s) for s in OUT_SIGNALS], n_wf, n_rf, np.array([dv[c] for c in chan], float),
+        [core.index(s) for s in OUT_SIGNALS], n_wf, n_rf, np.array([dv[c] for c in chan], float), cue_out_rows,
     )
 
 
@@ -317,6 +338,7 @@ def stack_systems(models: list[DiscreteModel]):
         tuple(np.stack([s.Mh[i] for s in systems]) for i in range(len(lay0.hold_levels))),
         np.stack([s.n_wf for s in systems]), np.stack([s.n_rf for s in systems]),
         np.stack([s.dvar for s in systems]), np.stack([s.Cw for s in systems]),
+        np.stack([s.Mrec for s in systems]),
     )
     step_lines, out_alias = step_structure(lay0, systems)
     layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf, step_lines=step_lines, out_alias=out_alias)

@@ -373,6 +373,10 @@ class KernelStatic:
         [R] noise limit, standard deviations.
     records : bool
         also return full time histories (opt-in: they grow with the run).
+    cue_records : bool
+        with ``records``, also each cue's input (the cued error) and output x_hat per step
+        (:func:`jaxfid.discrete.cue_record_signals`, from ``DiscreteSystem.Mrec``): record-only
+        products, so the reductions are the same with or without them.
     block : int
         steps per step block (:func:`step_block`; a divisor of the hold period).
     groups : tuple, optional
@@ -394,6 +398,19 @@ class KernelStatic:
     groups: tuple | None = None
     tile: int | None = None
     mesh: object = None
+    cue_records: bool = False
+
+
+def _cue_record_map(lay: Layout, sys: DiscreteSystem, Lb: int):
+    """The record-only signals of a step block (:func:`jaxfid.discrete.cue_record_signals`):
+    ``(WcT, WchT, Wce)`` with ``WcT @ [x; win] + WchT @ [held; held r] + e_blk @ Wce``
+    their values by (step, signal), ``win`` every line's window (those that feed only
+    the holds included: the cued errors y_e, ydot_e, h_e read them)."""
+    no, nr = lay.n_out, sys.Mrec.shape[-1]
+    aug = sys._replace(M=jnp.concatenate([sys.M, sys.Mrec], axis=1))
+    mt = _block_map(lay, aug, Lb, kept=tuple(range(no, no + nr)))
+    a = lay.n + (lay.n_wf + lay.n_rf) * Lb
+    return mt.W[:a, a:].T, mt.W[a:, a:].T, mt.We[:, a:]
 
 
 def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs):
@@ -450,6 +467,9 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     sl = tuple(range(nd)) if lay.step_lines is None else tuple(int(c) for c in lay.step_lines)
     sgroups = _runs(groups, sl)
     mt = _block_map(lay, sys, Lb, kept)
+    cue = bool(records and st.cue_records and nh)
+    if cue:
+        WcT, WchT, Wce = _cue_record_map(lay, sys, Lb)
     rows_in = np.concatenate([np.arange(n), (n + np.array(sl, int)[:, None] * Lb + np.arange(Lb)[None, :]).reshape(-1)])
     WT = mt.W[rows_in].T  # (O, n + n_sl Lb): [x; win of the step-read lines] -> block outputs
     WhT = mt.W[n + nd * Lb:].T  # (O, 2 n_hold): the held cues' part, the same for every block of a period
@@ -479,6 +499,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     if na and not y_kept:
         e_al = e_al.at[:, :, :, na - 2:, 0].set(-ydes.reshape(Pp, nsub, Lb, 2))
     e_hold = tuple((ext[:, 0] @ h[4])[..., None] for h in mt.hold)  # (Pp, n_lev, 1) per level
+    e_cue = (ext.reshape(Pp, nsub, Lb * ext.shape[-1]) @ Wce)[..., None] if cue else None  # (Pp, nsub, Lb 2 n_hold, 1)
     mask = padp(inp.mask, 0).reshape(Pp, nsub, Lb, 1, 1)  # (period, block, step, 1, 1)
     jj = jnp.arange(Pp, dtype=jnp.int32)
     tb = padp(inp.t)[::Gp, 0]  # (nblk,) start of each DFT block
@@ -497,7 +518,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         return jnp.concatenate(w, axis=0) if len(w) > 1 else w[0]
 
     def period_body(c, xs):
-        e_p, eh_p, m, ea_p, pos, r_new = xs  # pos: the buffer position of the period's first step
+        e_p, eh_p, m, ea_p, pos, r_new, ec_p = xs  # pos: the buffer position of the period's first step
         x, hist, held, r = c  # the period scan carries no summaries nor counters (once per DFT block)
         win = window(hist, pos, sgroups, Lb)
         if nh:
@@ -509,10 +530,15 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
             r = (sqrt_dv * r_new).astype(dtype)  # as drawn: float64 normals, scaled, then cast
         # the held cues' part of every block of the period, once: (O, 2 n_hold) @ (2 n_hold, B)
         c_hr = WhT @ jnp.concatenate([held, held * r], axis=0)
-        parts = []
+        c_cue = WchT @ jnp.concatenate([held, held * r], axis=0) if cue else None
+        parts, cues = [], []
         for b in range(nsub):
             if b:
                 win = window(hist, pos + b * Lb, sgroups, Lb)
+            if cue:  # record-only: the cued errors and cue outputs of the block's steps
+                wall = window(hist, pos + b * Lb, groups, Lb)
+                zc = WcT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ec_p[b] + c_cue)
+                cues.append(zc.reshape(Lb, 2 * nh, B))
             z = WT @ jnp.concatenate([x, win.reshape(len(sl) * Lb, B)], axis=0) + (e_p[b] + c_hr)
             x = z[:n]
             lines = z[n:a_out].reshape(nd, Lb, B)
@@ -530,14 +556,14 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         sig = _rowmax(ab.reshape(Lb * no, B))  # (B,): the envelope
         stats = jnp.concatenate([sq, emax, sig[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (6, B)
         S = jnp.stack([o[:, :4] for o in parts])  # (nsub, Lb, 4, B)
-        rec = (jnp.stack(parts), held) if records else None
+        rec = (jnp.stack(parts), held, jnp.stack(cues) if cue else None) if records else None
         return (x, hist, held, r), (S, stats, rec)
 
     def block_body(c, xs):
-        cb, sb, noise_b, pxs = xs
+        cb, sb, noise_b, pxs, ec_b = xs
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
-        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb))
+        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb, ec_b))
         c = _Carry(*cp, c.k + K, c.red)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
@@ -576,18 +602,21 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     pos_p = jnp.asarray(L + N * np.arange(Gp), jnp.int32)  # buffer position of each period of a DFT block
     pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(e_al), blk(jj))
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
-    cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))
+    cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs, blk(e_cue) if cue else None))
     red = cT.red
     red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,
                      red.peak, red.env.T, red.alive, red.diverge_step)
     outs = None
     if records:
-        o, h = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B)
+        o, h, cr = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B), (nblk, Gp, nsub, Lb, 2 n_hold, B)
         o = jnp.swapaxes(o.reshape((Pp * N, no, B)), 1, 2)
         o = o[..., np.argsort(full)]
         o = o.at[..., np.array([_Y, _H])].add(padp(inp.ydes).reshape(Pp * N, 1, 2))  # y - y_des back to y, h
         h = jnp.repeat(jnp.swapaxes(h.reshape((Pp, nh, B)), 1, 2), N, axis=0)
-        outs = jnp.concatenate([o, h], axis=-1)[:P * N]  # (steps_padded, B, n_out + n_hold)
+        pieces = [o, h]
+        if cue:  # the cued errors, then the cue outputs
+            pieces.append(jnp.swapaxes(cr.reshape((Pp * N, 2 * nh, B)), 1, 2))
+        outs = jnp.concatenate(pieces, axis=-1)[:P * N]  # (steps_padded, B, n_out + n_hold [+ 2 n_hold])
     return red, outs
 
 
@@ -652,10 +681,14 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
-                  records: bool = False, tile: int | None = None, mesh=None) -> KernelStatic:
+                  records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
+    if cue_records and not records:
+        raise ValueError("cue_records: the cue records come with the records; pass records=True as well")
+    if cue_records and lay.n_hold and getattr(sys, "Mrec", None) is None:
+        raise ValueError("cue_records: the system has no Mrec (build it with jaxfid.discrete.stack_systems)")
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh)
+                        mesh=mesh, cue_records=bool(cue_records))
