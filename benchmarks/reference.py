@@ -1,4 +1,5 @@
-"""References for the rollout benchmark (issue 6), independent of ``jaxfid.kernel.rollout``'s scan.
+"""Baselines for the rollout benchmark (issue 6): other implementations of the scan of
+``jaxfid.kernel.rollout``, not of the model.
 
 * :func:`numpy_rollout`: the same discrete closed loop in NumPy, batched over seeds with a
   Python loop over steps -- one fused product ``[x, u] @ M`` per step (the unpadded step
@@ -7,8 +8,13 @@
   the clipped noise multipliers drawn from the same keys
   (:func:`jaxfid.model.visual_cue.noise_key`, :func:`jaxfid.model.visual_cue.hold_multipliers`), the
   divergence test at each period's end and the single-frequency DFTs accumulated per
-  period.  It gives the JAX rollout's numbers (checked by the benchmark and by
-  ``tests/test_performance.py``).
+  period.  It takes the step matrices, the layout, the hold levels and the commands
+  from jaxfid, so it checks the scan machinery (step blocks, delay windows, the factored
+  DFT, tiles, divergence), not the model's wiring: the benchmark's ``numpy_ratio``
+  baseline, and a second reference for ``tests/test_performance.py`` beside the JAX one
+  (:mod:`jaxfid.kernel.reference`).  The wiring is checked against independent models
+  elsewhere (``tests/reference_loop.py``; the cues against
+  :func:`jaxfid.model.visual_cue.run` in ``tests/test_kernel_reference.py``).
 * :func:`naive_dlsim`: the naive floor, one seed at a time through
   ``scipy.signal.dlsim`` on the *linear part alone* -- the noise-free loop with holds
   frozen and delay lines as shift registers (:func:`jaxfid.estimate.stability.step_maps`).  It
@@ -19,9 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxfid.discrete import DiscreteModel
-from jaxfid.estimate.hqsf import METRIC_OMEGA
-from jaxfid.kernel.rollout import N_SEGMENTS, commands_for
+from jaxfid.config import METRIC_OMEGA
+from jaxfid.discrete import DiscreteModel, commands_for
+from jaxfid.kernel.rollout import N_SEGMENTS
 
 __all__ = ["numpy_rollout", "noise_multipliers", "naive_dlsim", "useful_flops", "blas_threads"]
 
@@ -83,7 +89,7 @@ def numpy_rollout(md: DiscreteModel, seeds, *, omega=METRIC_OMEGA, commands=None
     """The closed loop of ``md`` for ``seeds`` in NumPy (see the module docstring).
 
     Returns ``C``, ``U`` (B, 2, n_omega) complex, ``rms_err``, ``max_err`` (B, 2), ``peak``,
-    ``env`` (B, N_SEGMENTS), ``alive``, ``diverge_step`` like :class:`jaxfid.kernel.rollout.RolloutResult`
+    ``env`` (B, N_SEGMENTS), ``alive``, ``diverge_step`` like :class:`jaxfid.studies.engine.RolloutResult`
     (one configuration).
     """
     cfg, lay = md.cfg, md.layout

@@ -8,9 +8,13 @@ engine (``jaxfid.kernel.rollout.rollout``, the path ``simulate`` takes: seeds sh
 device, tiles), and in the same process
 
 * the machine's GEMM rate: a large ``numpy`` matrix product of the same dtype (both cores);
-* (a) the NumPy implementation of the same discrete system and nonlinear elements
-  (``benchmarks/reference.py``), batched over seeds, a Python loop over steps -- checked to
-  give the same numbers on a short run;
+* (a) the NumPy implementation of the same scan (``benchmarks/reference.py``: the
+  package's step matrices, layout, holds and commands), batched over seeds, a Python loop
+  over steps -- checked to give the same numbers on a short run; the ``numpy_ratio``
+  baseline;
+* (a') the package's readable JAX reference (``jaxfid.kernel.reference``: one step at a
+  time, one ``lax.scan`` over steps, vmapped over seeds), the specification the engine is
+  tested against -- the same check, and its speed (``jax_reference_ratio``);
 * (b) the naive floor: ``scipy.signal.dlsim`` one seed at a time on the *linear part alone*
   (holds frozen, noise off, delays as shift registers; it cannot close the nonlinear loop).
 
@@ -28,7 +32,6 @@ import os
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def parse():
@@ -47,23 +50,21 @@ def parse():
 
 
 ARGS = parse()
-sys.path.insert(0, HERE)
-from jaxfid.runtime import set_host_devices  # noqa: E402  (jax's backend has not started yet)
+from jaxfid.runtime import configure  # noqa: E402  (before jax's backend starts: host devices, XLA flags)
 
-set_host_devices(ARGS.devices if ARGS.devices is not None else (os.cpu_count() or 1))
+configure(devices=ARGS.devices if ARGS.devices is not None else (os.cpu_count() or 1))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import jaxfid  # noqa: E402,F401
-from jaxfid.config import table3_config  # noqa: E402
-from jaxfid.runtime import put_seeds, seed_mesh  # noqa: E402
-from jaxfid.discrete import build_discrete, stack_systems  # noqa: E402
-from jaxfid.estimate.hqsf import METRIC_OMEGA  # noqa: E402
-from jaxfid.kernel.rollout import (commands_for, delay_groups, rollout, seed_keys, seed_layout, shared_inputs,  # noqa: E402
-                            simulate, step_block)
-from jaxfid.model.visual_cue import clip_variance  # noqa: E402
+from jaxfid.config import METRIC_OMEGA, table3_config  # noqa: E402
+from jaxfid.discrete import build_discrete, commands_for, stack_systems  # noqa: E402
+from jaxfid.kernel.reference import rollout_reference  # noqa: E402
+from jaxfid.kernel.rollout import kernel_static, rollout, seed_keys, shared_inputs  # noqa: E402
+from jaxfid.kernel.sharding import put_seeds, seed_mesh  # noqa: E402
+from jaxfid.studies.engine import seed_layout, simulate  # noqa: E402
+# the sibling baseline module: this script's folder is on sys.path when it runs as a script
 from reference import blas_threads, naive_dlsim, numpy_rollout, useful_flops  # noqa: E402
 
 
@@ -105,12 +106,11 @@ class Engine:
         seeds = np.arange(n_pad)
         self.keys = put_seeds(np.asarray(seed_keys(seeds, lay.hold_channels))[None], mesh)
         self.sets = jnp.zeros((1,), jnp.int32)
-        self.kw = dict(lay=lay, omega=tuple(float(w) for w in METRIC_OMEGA), dt=cfg.dt, bound=cfg.bound,
-                       kappa=clip_variance(cfg.clip), clip=cfg.clip, block=step_block(lay.period),
-                       groups=delay_groups(lay, self.sys.n_wf, self.sys.n_rf), tile=tile, mesh=mesh)
+        self.static = kernel_static(lay, sys_, omega=METRIC_OMEGA, dt=cfg.dt, bound=cfg.bound, clip=cfg.clip, tile=tile,
+                                    mesh=mesh)
         self.steps, self.n_seeds, self.n_pad, self.tile, self.ndev = cfg.steps, n_seeds, n_pad, tile, ndev
         t = time.perf_counter()
-        self.fn = rollout.lower(self.sys, self.keys, self.inp, self.sets, **self.kw).compile()
+        self.fn = rollout.lower(self.static, self.sys, self.keys, self.inp, self.sets).compile()
         self.compile_s = time.perf_counter() - t
 
     def run(self):
@@ -127,6 +127,42 @@ class Engine:
 
 
 _ENGINES = {}
+
+
+def jax_reference(cfg, check_seeds, n_seeds: int, repeats: int) -> dict:
+    """The per-step JAX reference (jaxfid.kernel.reference) on ``cfg``: its largest
+    relative difference from the engine (``simulate``) on ``check_seeds``, and its
+    compile and run time for ``n_seeds`` seeds (one device, no tiles: it is the spec, not
+    an engine)."""
+    md = build_discrete(cfg)
+    lay, sys_ = stack_systems([md])
+    sysj = jax.tree_util.tree_map(jnp.asarray, sys_)
+    inp = shared_inputs(commands_for(cfg), cfg.dt, lay.period)
+    st = kernel_static(lay, sys_, omega=METRIC_OMEGA, dt=cfg.dt, bound=cfg.bound, clip=cfg.clip)
+    keys = lambda s: seed_keys(s, lay.hold_channels)[None]
+    red, _ = rollout_reference(st, sysj, keys(check_seeds), inp)
+    got = simulate([cfg], check_seeds)
+    F = len(METRIC_OMEGA)
+    d = np.asarray(red.dft)[0]
+    C, U = d[:, :2, :, 0] + 1j * d[:, :2, :, 1], d[:, 2:, :, 0] + 1j * d[:, 2:, :, 1]
+    assert C.shape[-1] == F
+    rel = lambda x, y: float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-300))
+    agree = {"C": rel(got.C[0], C), "U": rel(got.U[0], U), "rms_err": rel(got.rms_err[0], np.sqrt(np.asarray(red.sse)[0] / cfg.steps)),
+             "env": rel(got.env[0], np.asarray(red.env)[0]),
+             "alive_equal": bool(np.array_equal(got.alive[0], np.asarray(red.alive)[0]))}
+    kb = keys(np.arange(n_seeds))
+    t = time.perf_counter()
+    fn = rollout_reference.lower(st, sysj, kb, inp).compile()
+    compile_s = time.perf_counter() - t
+    jax.block_until_ready(fn(sysj, kb, inp))
+    ts = []
+    for _ in range(max(1, repeats)):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(sysj, kb, inp))
+        ts.append(time.perf_counter() - t)
+    run_s = float(np.median(ts))
+    return {"agreement": agree, "seeds": n_seeds, "steps": cfg.steps, "compile_s": compile_s, "run_s": run_s,
+            "traj_steps_per_s": n_seeds * cfg.steps / run_s}
 
 
 def engine(cfg, n_seeds: int, dtype: str) -> Engine:
@@ -235,6 +271,16 @@ def main():
                     "traj_steps_per_s": np_tsps,
                     "engine_traj_steps_per_s": jx_tsps, "ratio": numpy_ratio}
 
+    # (a') the readable JAX reference (jaxfid.kernel.reference): same numbers, then its speed
+    jr = jax_reference(cfg_np, chk, 64 if quick else 256, repeats)
+    jr["ratio"] = jx_tsps / jr["traj_steps_per_s"]
+    print(f"JAX reference vs engine ({chk.size} seeds, {nd} s): max relative difference "
+          + ", ".join(f"{k} {v:.1e}" if isinstance(v, float) else f"{k} {v}" for k, v in jr["agreement"].items())
+          + f"; its speed ({jr['seeds']} seeds, {cfg_np.steps} steps, float64): compile {jr['compile_s']:.2f} s, run "
+          f"{jr['run_s']:.2f} s, {jr['traj_steps_per_s']:.3g} traj-steps/s; engine / reference {jr['ratio']:.1f}",
+          flush=True)
+    res["jax_reference"] = jr
+
     # (b) the naive floor
     nv = naive_dlsim(md, 1 if quick else 2)
     nv_steps = base.steps
@@ -248,7 +294,8 @@ def main():
                     "ratio": naive_ratio}
     res["load_end"] = load()
     line = {"traj_steps_per_s": by[head]["traj_steps_per_s"], "numpy_ratio": numpy_ratio, "naive_ratio": naive_ratio,
-            "roofline_fraction": by[head]["roofline_fraction"], "dtype": head[0], "seeds": head[1],
+            "roofline_fraction": by[head]["roofline_fraction"], "jax_reference_ratio": jr["ratio"],
+            "dtype": head[0], "seeds": head[1],
             "devices": jax.device_count(), "gemm_gflops": gemm[head[0]] / 1e9, "load": max(load0, res["load_end"]),
             "quick": bool(quick)}
     if ("float32", 1024) in by:

@@ -35,16 +35,15 @@ def parse():
 
 def main():
     a = parse()
-    from jaxfid.runtime import set_host_devices
+    from jaxfid.runtime import compile_seconds, configure
 
-    set_host_devices(a.devices if a.devices is not None else (os.cpu_count() or 1))
+    configure(devices=a.devices if a.devices is not None else (os.cpu_count() or 1))  # before jax starts
     import jax
 
-    from jaxfid.kernel import rollout
     from jaxfid.cli import main as cli
 
     load0 = os.getloadavg()[0]
-    c0 = rollout._compile_seconds()
+    c0 = compile_seconds()
     out = tempfile.mkdtemp(prefix="jaxfid_bench_t3_")
     t = time.perf_counter()
     if a.quick:
@@ -60,7 +59,7 @@ def main():
         argv += [] if a.duration is None else ["--duration", str(a.duration)]
         rc = cli(argv + ([] if a.figures else ["--no-figures"]))
     wall = time.perf_counter() - t
-    compile_s = rollout._compile_seconds() - c0
+    compile_s = compile_seconds() - c0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     with open(os.path.join(out, "table3.json")) as f:
         timing = json.load(f)["timing"]

@@ -2,6 +2,7 @@
 shape, identical sharded and unsharded runs, float32 within float64's intervals, memory
 bounded by chunking, and the factored DFT against the direct one."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -16,11 +17,23 @@ import pytest
 from jaxfid import runtime
 from jaxfid.config import TABLE3, table3_config
 from jaxfid.discrete import build_discrete
-from jaxfid.kernel.rollout import CHUNK_BUDGET_BYTES, auto_chunk, dft_basis, dft_store_dtype, memory_estimate, memory_note, rollout, simulate
+from jaxfid.kernel import sharding
+from jaxfid.kernel.rollout import dft_basis, rollout
+from jaxfid.studies.engine import CHUNK_BUDGET_BYTES, auto_chunk, dft_store_dtype, memory_estimate, memory_note, simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from reference import numpy_rollout  # noqa: E402
+
+
+def _load_benchmark_reference():
+    """benchmarks/reference.py (a script folder, not a package), loaded by path."""
+    spec = importlib.util.spec_from_file_location("jaxfid_benchmarks_reference",
+                                                  os.path.join(ROOT, "benchmarks", "reference.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+numpy_rollout = _load_benchmark_reference().numpy_rollout
 
 
 def _rel(a, b):
@@ -30,7 +43,7 @@ def _rel(a, b):
 @pytest.fixture
 def small_tiles(monkeypatch):
     """Tiles of 4 seeds, so that a few seeds exercise the tiled path (several tiles)."""
-    monkeypatch.setattr(devices, "CPU_TILE", 4)
+    monkeypatch.setattr(sharding, "CPU_TILE", 4)
 
 
 @pytest.mark.parametrize("name,kw", [
@@ -43,7 +56,9 @@ def small_tiles(monkeypatch):
 def test_rollout_equals_numpy_reference(name, kw, small_tiles):
     """The JAX rollout (step blocks, group windows, factored DFT, tiles) gives the numbers
     of benchmarks/reference.py -- a plain NumPy loop over steps with one fused [x, u] @ M
-    per step, ring buffers, holds in their levels and the same clipped multipliers -- to
+    per step, ring buffers, holds in their levels and the same clipped multipliers; it
+    takes the step matrices, layout, holds and commands from jaxfid, so it checks the
+    scan machinery, not the model's wiring (tests/test_kernel_reference.py) -- to
     1e-12 relative in the DFTs, tracking errors and envelope, and exactly in the
     divergence flags and steps."""
     cfg = table3_config(name, duration=4.0, **kw)
@@ -76,19 +91,19 @@ def test_no_recompile_across_configurations_and_delays(small_tiles):
 SHARD_SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np
-    from jaxfid.runtime import set_host_devices
-    assert set_host_devices(2)
+    from jaxfid.runtime import configure
+    assert configure(devices=2)["host_devices"] == 2
     import jax
-    import jaxfid.runtime as D
-    import jaxfid.kernel.rollout as R
-    D.CPU_TILE = 3  # equal tiles either way: 2 x 2 per device, or 4 on one
+    import jaxfid.kernel.sharding as S
+    import jaxfid.studies.engine as E
+    S.CPU_TILE = 3  # equal tiles either way: 2 x 2 per device, or 4 on one
     from jaxfid.config import table3_config
     assert jax.device_count() == 2, jax.devices()
     cfgs = [table3_config("1", duration=3.0), table3_config("11", duration=3.0)]
     seeds = np.arange(12)
     fields = ("C", "U", "rms_err", "max_err", "peak", "env", "alive", "diverge_step")
     seen = []
-    orig = R.rollout
+    orig = E.rollout
     class Spy:
         def __call__(self, *a, **k):
             out = orig(*a, **k)
@@ -96,11 +111,11 @@ SHARD_SCRIPT = textwrap.dedent("""
             return out
         def __getattr__(self, n):
             return getattr(orig, n)
-    R.rollout = Spy()
-    a = R.simulate(cfgs, seeds)
-    R.seed_mesh = lambda: None  # the same run on one device
-    b = R.simulate(cfgs, seeds)
-    R.rollout = orig
+    E.rollout = Spy()
+    a = E.simulate(cfgs, seeds)
+    E.seed_mesh = lambda *a, **k: None  # the same run on one device
+    b = E.simulate(cfgs, seeds)
+    E.rollout = orig
     diff = {f: float(np.max(np.abs(np.asarray(getattr(a, f), float) - np.asarray(getattr(b, f), float)))) for f in fields}
     print(json.dumps({"devices": seen, "diff": diff, "timing": [a.timing["devices"], b.timing["devices"]]}))
 """)
@@ -183,7 +198,7 @@ def test_dft_store_complex64_keeps_the_metric():
 def test_factored_dft_equals_direct():
     """The factored DFT basis (exact DFT at Chebyshev node frequencies, interpolated in
     frequency) equals exp(-j w t) to 1e-14 on the metric grid and on an irregular grid."""
-    from jaxfid.estimate.hqsf import METRIC_OMEGA
+    from jaxfid.config import METRIC_OMEGA
 
     for om, K in ((METRIC_OMEGA, 300), (METRIC_OMEGA, 36), (2 * np.pi * np.arange(3, 120, 7) / 100.0, 300)):
         W1r, W2 = dft_basis(om, 0.005, K)
@@ -230,9 +245,10 @@ def test_unrolled_threefry_gives_the_same_bits():
 CODEGEN_SCRIPT = textwrap.dedent("""
     import os, sys
     import numpy as np
-    import jaxfid
+    from jaxfid.runtime import configure
+    configure(devices=1)  # as tests/conftest.py, with JAXFID_XLA_FLAGS=0 from the caller
     from jaxfid.config import table3_config
-    from jaxfid.kernel.rollout import simulate
+    from jaxfid.studies.engine import simulate
     assert "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""), os.environ.get("XLA_FLAGS")
     r = simulate([table3_config("1", duration=3.0)], np.arange(8))
     np.savez(sys.argv[1], C=r.C, U=r.U, rms_err=r.rms_err, env=r.env, alive=r.alive)
@@ -240,11 +256,11 @@ CODEGEN_SCRIPT = textwrap.dedent("""
 
 
 def test_cpu_codegen_flags_change_no_number(tmp_path, monkeypatch):
-    """jaxfid sets XLA CPU's loop emitters at import (``jaxfid.runtime.CPU_XLA_FLAGS``, for
-    speed); XLA's default emitters (a fresh interpreter with ``JAXFID_XLA_FLAGS=0``) give
+    """``jaxfid.runtime.configure`` sets XLA CPU's loop emitters (``CPU_XLA_FLAGS``, for
+    speed; tests/conftest.py calls it); XLA's default emitters (a fresh interpreter with ``JAXFID_XLA_FLAGS=0``) give
     the same results bit for bit.  The user's own choice of the flag is kept."""
-    if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:
-        assert all(f in os.environ.get("XLA_FLAGS", "").split() for f in devices.CPU_XLA_FLAGS)
+    if runtime.CPU_XLA_FLAGS_JAXLIB[0] <= runtime._jaxlib_version() < runtime.CPU_XLA_FLAGS_JAXLIB[1]:
+        assert all(f in os.environ.get("XLA_FLAGS", "").split() for f in runtime.CPU_XLA_FLAGS)
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     env["JAXFID_XLA_FLAGS"] = "0"
@@ -257,13 +273,13 @@ def test_cpu_codegen_flags_change_no_number(tmp_path, monkeypatch):
     for f in ref.files:
         assert np.array_equal(np.asarray(getattr(r, f)), ref[f]), f
     # the user's own flag wins; the opt-out adds nothing (as if jax had not started yet)
-    monkeypatch.setattr(devices, "backend_started", lambda: False)
+    monkeypatch.setattr(runtime, "backend_started", lambda: False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    assert devices.set_cpu_codegen() == [] and os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    assert runtime.set_cpu_codegen() == [] and os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     monkeypatch.setenv("JAXFID_XLA_FLAGS", "0")
-    assert devices.set_cpu_codegen() == []
+    assert runtime.set_cpu_codegen() == []
     monkeypatch.setenv("JAXFID_XLA_FLAGS", "1")
-    if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:
-        assert devices.set_cpu_codegen() == list(devices.CPU_XLA_FLAGS)
-        assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", *devices.CPU_XLA_FLAGS]
+    if runtime.CPU_XLA_FLAGS_JAXLIB[0] <= runtime._jaxlib_version() < runtime.CPU_XLA_FLAGS_JAXLIB[1]:
+        assert runtime.set_cpu_codegen() == list(runtime.CPU_XLA_FLAGS)
+        assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", *runtime.CPU_XLA_FLAGS]

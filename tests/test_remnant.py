@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import scipy.signal
 
-import jaxfid  # noqa: F401  (x64)
-from jaxfid import remnant as R
-from jaxfid import visual_cue as V
+import jaxfid  # noqa: F401
+from jaxfid.studies import remnant as R
+from jaxfid.model import visual_cue as V
 
 PLANTS = ("1/(0)", "1/s^2")
 

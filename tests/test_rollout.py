@@ -11,7 +11,8 @@ import scipy.signal
 
 from jaxfid.config import table3_config
 from jaxfid.discrete import OUT_SIGNALS, build_discrete
-from jaxfid.kernel.rollout import _gather_delay, commands_for, simulate
+from jaxfid.kernel.rollout import _gather_delay
+from jaxfid.studies.engine import simulate
 from jaxfid.estimate.stability import discrete_statespace, linear_verdict, simulated_verdict
 from jaxfid.model import visual_cue as vc
 
@@ -207,6 +208,7 @@ def test_step_structure_is_exact(monkeypatch):
     13: different motion systems), the aliased outputs' columns equal their lines'
     columns, and a rollout without the structure (every line read, every signal
     computed; noise, holds, records on) gives the same numbers to rounding."""
+    import jaxfid.discrete as Dm
     import jaxfid.kernel.rollout as R
     from jaxfid.discrete import stack_systems
 
@@ -229,7 +231,7 @@ def test_step_structure_is_exact(monkeypatch):
     seeds = np.arange(8)
     got = simulate([cfg], seeds, records=True)
     plain = stack_systems
-    monkeypatch.setattr(R, "stack_systems", lambda ms: (lambda l, s: (replace(l, step_lines=None, out_alias=()), s))(*plain(ms)))
+    monkeypatch.setattr(Dm, "stack_systems", lambda ms: (lambda l, s: (replace(l, step_lines=None, out_alias=()), s))(*plain(ms)))
     ref = simulate([cfg], seeds, records=True)
     for f in ("C", "U", "rms_err", "env", "peak"):
         a, b = np.asarray(getattr(got, f)), np.asarray(getattr(ref, f))
