@@ -70,8 +70,9 @@ CASES = {
 def test_fast_kernel_equals_reference(case):
     """The blocked fast kernel (step blocks, group windows, factored DFT, tiles) and the
     per-step reference give the same reductions (the module docstring's tolerance) for
-    Table 3 configurations 1 and 13 and a diverging variant, 6 seeds; for 13 and the
-    variant the divergence flags and steps are exercised (some seeds diverge)."""
+    Table 3 configurations 1 (4 seeds in tiles of 2) and 13 and a diverging variant (6
+    seeds); for 13 and the variant the divergence flags and steps are exercised (seeds
+    diverge in different periods; for 13 some do not)."""
     cfg, tile = CASES[case]
     _, st, sys, keys, inp = _problem(cfg, 6 if tile is None else 4, tile=tile)
     fast, _ = rollout(st, sys, keys, inp)
