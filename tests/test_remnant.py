@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import scipy.signal
 
-
 from jaxfid.studies import remnant as R
 from jaxfid.model import visual_cue as V
 
