@@ -47,11 +47,10 @@ def main():
     out = tempfile.mkdtemp(prefix="jaxfid_bench_t3_")
     t = time.perf_counter()
     if a.quick:
-        from jaxfid.studies.table3 import run_table3, write_table3
+        from jaxfid.studies.table3 import reproduce
 
         seeds = 16
-        res = run_table3(seeds, dtype=a.dtype, overrides={"duration": 5.0}, cache_dir=os.path.join(out, ".chunks"))
-        write_table3(res, out)
+        reproduce(out, seeds, dtype=a.dtype, duration=5.0)
         rc = 0
     else:
         seeds = a.seeds
@@ -67,8 +66,8 @@ def main():
           f"device(s); wall {wall:.1f} s (compile {compile_s:.1f} s, simulate {timing.get('wall_s', float('nan')):.1f} s), "
           f"peak RSS {peak:.0f} MB, load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; exit {rc}", file=sys.stderr)
     line = {"wall_s": wall, "compile_s": compile_s, "peak_rss_mb": peak, "seeds": seeds, "dtype": a.dtype,
-            "devices": jax.device_count(), "simulate_s": timing.get("wall_s"), "chunk": timing.get("chunk"),
-            "dft_store": timing.get("dft_store"), "duration_s": a.duration,
+            "devices": jax.device_count(), "simulate_s": timing.get("wall_s"),
+            "chunks": timing.get("chunks_computed"), "duration_s": a.duration,
             "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick)}
     print(json.dumps(line, default=float))
     return rc

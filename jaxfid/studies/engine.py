@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import METRIC_OMEGA, SimConfig
-from ..discrete import OUT_SIGNALS, prepare, same_layout_fields
+from ..discrete import OUT_SIGNALS, cue_record_signals, prepare, same_layout_fields
 from ..kernel.rollout import N_SEGMENTS, Reductions, kernel_static, rollout, seed_keys, shared_inputs
 from ..kernel.sharding import default_tile, put_seeds, seed_mesh, to_host
 from ..model.inverse import Commands
@@ -154,7 +154,7 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=METR
         keys = put_seeds(np.stack([np.asarray(seed_keys(s, prob.layout.hold_channels)) for s in uniq]), mesh)
         c0 = configs[0]
         st = kernel_static(prob.layout, prob.system, omega=omega, dt=c0.dt, bound=c0.bound, clip=c0.clip,
-                           records=records, tile=tile, mesh=mesh)
+                           records=records, cue_records=records, tile=tile, mesh=mesh)
         t1 = _time.perf_counter()
         red, outs = rollout(st, sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32))  # dispatched
         t_run += _time.perf_counter() - t1
@@ -267,7 +267,11 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         rec = {"time": cmds.time}
         for i, s in enumerate(OUT_SIGNALS):
             rec[s] = np.moveaxis(o[..., i], 1, 2)  # (cfg, B, steps)
-        rec["held"] = np.moveaxis(o[..., len(OUT_SIGNALS):], 1, 2)  # (cfg, B, steps, n_hold)
+        no, nh = len(OUT_SIGNALS), len(models[0].layout.hold_channels) if models else 0
+        rec["held"] = np.moveaxis(o[..., no:no + nh], 1, 2)  # (cfg, B, steps, n_hold)
+        if models:  # the cue records: each hold's cued error, then each cue's output (jaxfid.discrete.cue_record_signals)
+            for i, s in enumerate(cue_record_signals(models[0].layout)):
+                rec["cue:" + s] = np.moveaxis(o[..., no + nh + i], 1, 2)
     timing.update(chunk=int(chunk), dft_store=str(store))
     return RolloutResult(
         configs, seeds, np.asarray(omega), C, U, np.sqrt(cat["sse"] / steps), cat["maxerr"], cat["peak"], cat["env"],
@@ -316,7 +320,7 @@ def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None =
     cdt = dft_store_dtype(n_cfg, n_seeds, dtype=dtype, n_omega=n_omega, dft_store=dft_store)
     citem = cdt.itemsize
     per_seed_out = (2 * 4 * n_omega + 2 + 2 + 1 + N_SEGMENTS + 2) * item  # one configuration's reductions
-    rec = steps * (len(OUT_SIGNALS) + n_hold) * item if records else 0
+    rec = steps * (len(OUT_SIGNALS) + 3 * n_hold) * item if records else 0  # signals, held values, cue records
     result = n_cfg * n_seeds * (4 * n_omega * citem + 4 * 8 + (N_SEGMENTS + 4) * item) + n_cfg * n_seeds * rec
     chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
     work = 3 * n_cfg * chunk * (per_seed_out + rec)  # chunk i + 1 computing, chunk i on the device and on the host
