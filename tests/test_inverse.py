@@ -30,12 +30,26 @@ def test_eq11_endpoints_and_rate():
     assert abs(ydes_rate(1e-9)) < 1e-6 and abs(ydes_rate(10 - 1e-9)) < 1e-6
 
 
-def test_relative_degrees_structure_and_slope(design):
-    """d = (6, 6) after the dynamic extension of h_c; the structural degrees equal the
-    high-frequency slope of P (decades per decade), an independent numerical check."""
-    assert design.d == (6, 6)
-    assert design.extension == (0, 1)
-    assert np.allclose(design.hf_slope, -design.rd_structure, atol=0.05)
+def test_relative_degrees_after_extension_from_markov_parameters(design):
+    """d = (6, 6) with one integrator on h_c (extension (0, 1)), read off P's Markov
+    parameters C A^k B (independent of the block-structure path search and of the
+    high-frequency slope, which ``design_inverse`` itself checks): the first non-zero
+    parameter of each entry, plus the extension's integrator, is at k = 5 for both outputs
+    in a column pattern whose leading matrix E is non-singular -- while without the
+    extension E (the leading parameters at y's degree 5 and h's 5) has a zero y_c column."""
+    assert design.d == (6, 6) and design.extension == (0, 1)
+    P = design.P
+    A, B, C = (np.asarray(m) for m in (P.A, P.B, P.C))
+    mk = [C @ np.linalg.matrix_power(A, k) @ B for k in range(8)]
+    # the leading parameters are O(50..3e5); the ones before them are exact zeros
+    first = np.array([[next(k for k, m in enumerate(mk) if abs(m[i, j]) > 1e-6) for j in range(2)] for i in range(2)])
+    rd = first + 1 + np.asarray(design.extension)[None, :]
+    assert tuple(rd.min(axis=1)) == design.d
+    E = np.array([[mk[design.d[i] - 1 - design.extension[j]][i, j] if rd[i, j] == design.d[i] else 0.0
+                   for j in range(2)] for i in range(2)])
+    assert np.linalg.cond(E) < 1e3, E
+    E0 = np.array([[mk[4][i, j] for j in range(2)] for i in range(2)])  # no extension: both outputs at degree 5
+    assert np.abs(E0[:, 0]).max() < 1e-6 and np.abs(E0[:, 1]).min() > 40
 
 
 def test_y_sees_h_c_at_degree_5_without_extension(design):
@@ -129,19 +143,64 @@ def test_commands_track_desired_trajectory(design):
     assert 0.0 <= c.shift[0] <= 0.6 and 0.0 <= c.shift[1] <= 0.6
 
 
+def _independent_noncausal(cfg, pre=20.0, n_fft=2**15, w_h=50.0, d=(6, 6)):
+    """A non-causal inversion written here, sharing nothing with jaxfid.model.inverse: the
+    nominal loop with exact-to-round-off delays from tests/reference_loop.py (inputs y_c,
+    ydot_c = s y_c, h_c), c = P(jw)^-1 diag(1/(s/w_h+1)^(d_i+1)) y_des by numpy FFT on a
+    periodic grid from t = -pre (y_des = H(0) part + the response of (H(s) - H(0))/s to
+    its compactly supported rate), each axis advanced by the whole number of steps in
+    [0, lead_in] that minimises the predicted tracking error of the filter alone."""
+    from jaxfid.model.loop import solved_pilot
+    from reference_loop import freqresp, reference_loop
+
+    p = solved_pilot(None)
+    S = reference_loop(p.roll.K_PF, p.heave.K_PF, "perfect", outer=True, inputs=["y_c", "ydot_c", "h_c"],
+                       outputs=["y", "h"])
+    dt, steps = cfg.dt, cfg.steps
+    t = -pre + dt * np.arange(n_fft)
+    tt = np.clip(t, 0.0, 10.0)
+    yd = np.where(t >= 10, 100.0, 100 / 16 * (np.cos(3 * np.pi * tt / 10) - 9 * np.cos(np.pi * tt / 10) + 8))
+    rate = np.where((t > 0) & (t < 10), 100 / 16 * np.pi / 10 * (9 * np.sin(np.pi * tt / 10) - 3 * np.sin(3 * np.pi * tt / 10)), 0.0)
+    w = 2 * np.pi * np.fft.rfftfreq(n_fft, dt)
+    w0 = 1e-4  # w = 0: H(j w0) = H(0) + j w0 H'(0) + O(w0^2)
+    s_ = 1j * np.concatenate([[w0], w[1:]])
+    F = freqresp(S, s_.imag)
+    P = np.stack([F[:, :, 0] + s_[:, None] * F[:, :, 1], F[:, :, 2]], axis=-1)
+    lp = np.stack([(s_ / w_h + 1) ** -(di + 1) for di in d], axis=-1)  # (w, axis)
+    R = np.fft.rfft(rate) * dt
+
+    def through(H):  # y_des on both axes through H (w, out, axis)
+        H0, H1 = H[0].real, H[0].imag / w0
+        G = np.concatenate([H1[None], (H[1:] - H0[None]) / s_[1:, None, None]])
+        return yd[:, None] * H0.sum(-1)[None] + np.fft.irfft(G.sum(-1) * R[:, None], n_fft, axis=0) / dt
+
+    cmd = through(np.linalg.solve(P, np.eye(2)[None] * lp[:, None, :]))
+    pred = through(lp[:, :, None] * np.eye(2)[None])
+    n0, n_adv = int(round((pre - cfg.lead_in) / dt)), int(round(cfg.lead_in / dt))
+    err = lambda i, k: np.sqrt(np.mean((pred[n0 + k:n0 + k + steps, i] - yd[n0:n0 + steps]) ** 2))
+    k = [min(range(n_adv + 1), key=lambda kk: err(i, kk)) for i in range(2)]
+    return cmd[n0 + k[0]:n0 + k[0] + steps, 0], cmd[n0 + k[1]:n0 + k[1] + steps, 1]
+
+
 def test_snell_commands_close_to_noncausal_exact_inversion():
-    """Independent check (SPEC 7): a non-causal frequency-domain inversion of the nominal
-    loop with exact delays (no Pade, no reflection) gives commands within 0.005 ft of
-    Snell's, and both track to a few thousandths of a foot RMS in the discrete cues-off
-    loop."""
+    """Independent check (SPEC 7): the non-causal frequency-domain inversion of the nominal
+    loop with exact delays written in this file (:func:`_independent_noncausal`: the
+    reference loop, numpy FFT; no Pade, no reflection, no jaxfid inverse helper) gives
+    commands within 0.0013 ft (y_c) and 0.0007 ft (h_c) of Snell's (docs/model.md: 0.0012 /
+    0.0006 ft; measured 0.00116 / 0.00061 ft); ``jaxfid.model.inverse.noncausal_commands``
+    gives the same commands to 2e-5 ft (measured 7e-6); both command sets track to a few
+    thousandths of a foot RMS in the discrete cues-off loop, within 10% of each other."""
     from jaxfid.config import table3_config
+    from jaxfid.discrete import commands_for
     from jaxfid.model.inverse import noncausal_commands
-    from jaxfid.kernel.rollout import commands_for, simulate
+    from jaxfid.studies.engine import simulate
 
     cfg = table3_config("nominal", cues=False, duration=30.0)
-    nc = noncausal_commands(cfg.steps, cfg.dt, cfg.lead_in)
+    y_c, h_c = _independent_noncausal(cfg)
     c = commands_for(cfg)
-    assert np.abs(c.y_c - nc.y_c).max() < 5e-3 and np.abs(c.h_c - nc.h_c).max() < 5e-3
+    assert np.abs(c.y_c - y_c).max() < 1.3e-3 and np.abs(c.h_c - h_c).max() < 7e-4
+    nc = noncausal_commands(cfg.steps, cfg.dt, cfg.lead_in)
+    assert np.abs(nc.y_c - y_c).max() < 2e-5 and np.abs(nc.h_c - h_c).max() < 2e-5
     r = simulate([cfg], [0])
     r_nc = simulate([cfg], [0], commands=nc)
     assert np.all(r.rms_err[0, 0] < 0.01) and np.all(r_nc.rms_err[0, 0] < 0.01), (r.rms_err, r_nc.rms_err)

@@ -413,15 +413,22 @@ def noncausal_commands(steps: int, dt: float, lead_in: float, *, design: Inverse
     n_shift = int(round(lead_in / dt))
     tg = -pre + dt * np.arange(steps + n0 + n_shift)
     n_fft, omega, R = _fft_grid(-pre, dt, tg.size)
-    eps = 1e-6
-    # the open-port core has the kinematic integrators: evaluate "w = 0" just above it
-    w_all = np.concatenate([[eps], [1e-3 * eps], omega[1:]])
+    # the open-port core has the kinematic integrators, so w = 0 itself cannot be
+    # evaluated, and just above it (1e-9 rad/s) the solve loses ~1e-5 relative (a 5e-4 ft
+    # offset of h_c).  H is real-symmetric, H(jw) = H0 + jw H1 + O(w^2): at w0 = 1e-4 rad/s
+    # Re H gives H0 and Im H / w0 gives H1, each to O(w0^2) = 1e-8 relative.
+    w0 = 1e-4
+    w_all = np.concatenate([[w0], omega[1:]])
     Pw = core.freqresp(w_all, externals=list(INPUTS))[:, [core.index(o) for o in OUTPUTS], :]
     lp = _lp(design, w_all, allpass=False)
     Hall = np.linalg.solve(Pw, np.eye(2)[None] * lp[:, None, :])
-    cmd, cmd_d = _apply(Hall[1:], (Hall[0] - Hall[1]) / (1j * eps), omega, R, n_fft, dt, tg)
-    Hp = lp[1:, :, None] * np.eye(2)[None]
-    pred, _ = _apply(Hp, (lp[0][:, None] * np.eye(2) - Hp[0]) / (1j * eps), omega, R, n_fft, dt, tg)
+    H1 = Hall[0].imag / w0 + 0j  # the limit of (H(s) - H(0))/s at s = 0
+    Hall[0] = Hall[0].real  # H(0)
+    cmd, cmd_d = _apply(Hall, H1, omega, R, n_fft, dt, tg)
+    Hp = lp[:, :, None] * np.eye(2)[None]
+    Hp1 = Hp[0].imag / w0 + 0j
+    Hp[0] = Hp[0].real
+    pred, _ = _apply(Hp, Hp1, omega, R, n_fft, dt, tg)
     yd = y_des(tg)
     ky, kh = (_best_shift(pred[:, i], yd, n0, steps, n_shift) for i in range(2))
     sy, sh = slice(n0 + ky, n0 + ky + steps), slice(n0 + kh, n0 + kh + steps)
