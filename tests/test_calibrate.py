@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-import jaxfid  # noqa: F401  (x64)
-from jaxfid import calibrate as C
+import jaxfid  # noqa: F401
+from jaxfid.studies import calibrate as C
 from jaxfid import cli
-from jaxfid import remnant as R
+from jaxfid.studies import remnant as R
 
 TINY = dict(nperseg=1024, segments=3, settle=2.0)  # 10.24 s analysed per seed, 1.23 rad/s bins
 TINY_CLI = ["--nperseg", "1024", "--segments", "3"]

@@ -11,7 +11,7 @@ from jaxfid.discrete import config_pilot
 from jaxfid.estimate.hqsf import analytic_hqsf, ensemble_hqsf, per_record_hqsf
 from jaxfid.model.loop import build_network
 from jaxfid.estimate.metric import axis_metric, bootstrap_ci, fidelity_metric
-from jaxfid.kernel.rollout import simulate
+from jaxfid.studies.engine import simulate
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +55,15 @@ def test_h1_matches_scipy_csd_on_fft_grid():
 def test_cues_off_empirical_hqsf_converges_to_analytic():
     """Cues off (c deterministic): the streamed DFTs obey the analytic loop with exact
     delays, U = H_cc C + H_cross C_other (both outer loops cut), with an error that halves
-    with dt (first order, ZOH); and the plain ratio |U/C| is within 3% of the analytic
-    HQSF on 0.1-3 rad/s (the rest is the small cross-axis term)."""
+    with dt (first order, ZOH).  At dt = 2.5 ms, at every frequency of 0.1-3 rad/s where
+    |C| is at least 1% of its largest value there (50 of 59 points for roll, 32 for
+    heave; the others are nulls of the maneuver's C, where the record's end effects
+    dominate: 38% at 2.2 rad/s), the maximum deviation from the analytic HQSF is below 1%
+    for heave's plain ratio |U/C| (measured 0.33%; its cross-axis term is below 0.5%) and
+    below 3% for roll's ratio |U - H_cross C_heave| / |C| (measured 2.6%).  Roll's plain
+    ratio is not within 3% (an earlier docstring said so; only its median is): the heave
+    command's path into u_m_roll is up to 6.6 times the roll path (at 0.45 rad/s), and the
+    plain ratio is off by up to 6.5x there."""
     errs = []
     for dt in (0.01, 0.005, 0.0025):
         cfg = table3_config("1", cues=False, dt=dt, duration=30.0)
@@ -69,10 +76,15 @@ def test_cues_off_empirical_hqsf_converges_to_analytic():
         C, U = r.C[0, 0], r.U[0, 0]  # (2, w)
         pred = np.einsum("wac,cw->aw", Hm, C)
         errs.append(np.max(np.abs(U - pred)[:, band] / np.abs(U)[:, band].max(axis=1, keepdims=True)))
-        if dt == 0.0025:
-            for j, ax in enumerate(("roll", "heave")):
-                ratio = per_record_hqsf(C[j], U[j])[band] / analytic_hqsf(net, ax, r.omega)[band]
-                assert np.median(np.abs(ratio - 1)) < 0.03
+    an = {ax: analytic_hqsf(net, ax, r.omega) for ax in ("roll", "heave")}
+    keep = [band & (np.abs(C[j]) >= 0.01 * np.abs(C[j][band]).max()) for j in range(2)]
+    assert keep[0].sum() == 50 and keep[1].sum() == 32
+    heave = per_record_hqsf(C[1], U[1]) / an["heave"]
+    assert np.max(np.abs(heave - 1)[keep[1]]) < 0.01
+    roll = np.abs(U[0] - Hm[:, 0, 1] * C[1]) / np.abs(C[0]) / an["roll"]
+    assert np.max(np.abs(roll - 1)[keep[0]]) < 0.03
+    roll_plain = per_record_hqsf(C[0], U[0]) / an["roll"]
+    assert np.median(np.abs(roll_plain - 1)[band]) < 0.03 < np.max(np.abs(roll_plain - 1)[keep[0]])
     ratios = np.array(errs[:-1]) / np.array(errs[1:])
     assert np.all((ratios > 1.6) & (ratios < 2.6)), (errs, ratios)
     assert errs[-1] < 0.02
