@@ -148,7 +148,9 @@ def test_recovery_through_the_cli(plant, factor, tmp_path):
 
     The band is widened to 0.3-60 rad/s: the fitted level's seed-to-seed scatter is set
     by record length x bandwidth; at these seed counts it is about 1.3% rms
-    (docs/remnant.md), so 5% is about 4 sigma.
+    (docs/remnant.md), so 5% is about 4 sigma (measured +1.0% and +0.9%: one draw, not
+    the claim; docs/remnant.md says so).  calibrate's defaults (16 seeds, 0.3-10 rad/s)
+    scatter by 3.5% rms, too much for a 1% test.
     """
     true = 0.5
     rdir, cdir = tmp_path / "ref", tmp_path / "cal"
