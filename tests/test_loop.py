@@ -212,8 +212,15 @@ def report():
 
 
 def test_cli_json_through_capsys(capsys):
-    """`jaxfid loops --json` prints one JSON object (capsys) and returns 0; a bad
-    --heave-yfs choice is an argparse error (exit 2)."""
+    """`jaxfid loops --json` returns 0 and prints exactly one JSON object on stdout
+    (captured with capsys; json.loads refuses anything after it), keyed by the four motion
+    kinds, and nothing on stderr; a bad --heave-yfs choice is an argparse error: exit 2,
+    with the bad value named on stderr."""
+    assert cli.main(["loops", "--json"]) == 0
+    cap = capsys.readouterr()
+    doc = json.loads(cap.out)
+    assert isinstance(doc, dict) and list(doc) == ["perfect", "large", "small", "static"], cap.out[:200]
+    assert cap.err == ""
     with pytest.raises(SystemExit) as exc:
         cli.main(["loops", "--heave-yfs", "quadratic"])
     assert exc.value.code == 2
