@@ -1,6 +1,7 @@
 """The fast rollout (issue 6): same numbers as an independent NumPy loop, one compile per
-shape, identical sharded and unsharded runs, float32 within float64's intervals, memory
-bounded by chunking, and the factored DFT against the direct one."""
+shape, identical sharded and unsharded runs, memory bounded by chunking, and the factored
+DFT against the direct one (float32 against float64: tests/test_float32.py; the XLA CPU
+code-generation flags: tests/test_codegen.py)."""
 
 import json
 import os
@@ -121,22 +122,6 @@ def test_sharded_equals_unsharded():
     assert all(v == 0.0 for v in out["diff"].values()), out["diff"]
 
 
-def test_float32_table3_metrics_within_float64_intervals():
-    """float32 (the throughput option) gives every configuration the status of float64,
-    and its per-record metric lies in float64's 95% interval (16 seeds, 20 s runs)."""
-    from jaxfid.studies.table3 import run_table3
-
-    kw = dict(overrides={"duration": 20.0})
-    a = run_table3(16, dtype="float64", **kw)
-    b = run_table3(16, dtype="float32", **kw)
-    for ra, rb in zip(a["rows"], b["rows"]):
-        assert ra["status"] == rb["status"], ra["config"]
-        if ra["metric_mean"] is None:
-            continue
-        assert ra["metric_ci_low"] <= rb["metric_mean"] <= ra["metric_ci_high"], (ra["config"], ra, rb)
-        assert abs(ra["metric"] - rb["metric"]) <= 0.5 * (ra["metric_ci_high"] - ra["metric_ci_low"]), ra["config"]
-
-
 def test_memory_estimate_and_chunking_for_8192_seeds():
     """8192 seeds x (14 + 1) configurations at 60 s: the automatic chunk keeps the working
     set under its budget and the whole estimate (results included) under 2 GB; results
@@ -225,45 +210,3 @@ def test_unrolled_threefry_gives_the_same_bits():
         unrolled_threefry_on_cpu()
     assert np.array_equal(unrolled, rolled)
     assert np.all(np.abs(unrolled) <= 3.0) and 0.5 < unrolled.std() < 1.5
-
-
-CODEGEN_SCRIPT = textwrap.dedent("""
-    import os, sys
-    import numpy as np
-    import jaxfid
-    from jaxfid.config import table3_config
-    from jaxfid.kernel.rollout import simulate
-    assert "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""), os.environ.get("XLA_FLAGS")
-    r = simulate([table3_config("1", duration=3.0)], np.arange(8))
-    np.savez(sys.argv[1], C=r.C, U=r.U, rms_err=r.rms_err, env=r.env, alive=r.alive)
-""")
-
-
-def test_cpu_codegen_flags_change_no_number(tmp_path, monkeypatch):
-    """jaxfid sets XLA CPU's loop emitters at import (``jaxfid.runtime.CPU_XLA_FLAGS``, for
-    speed); XLA's default emitters (a fresh interpreter with ``JAXFID_XLA_FLAGS=0``) give
-    the same results bit for bit.  The user's own choice of the flag is kept."""
-    if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:
-        assert all(f in os.environ.get("XLA_FLAGS", "").split() for f in devices.CPU_XLA_FLAGS)
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    env["JAXFID_XLA_FLAGS"] = "0"
-    out = tmp_path / "default_emitters.npz"
-    p = subprocess.run([sys.executable, "-c", CODEGEN_SCRIPT, str(out)], capture_output=True, text=True, env=env,
-                       cwd=ROOT, timeout=300)
-    assert p.returncode == 0, p.stderr[-3000:]
-    ref = np.load(out)
-    r = simulate([table3_config("1", duration=3.0)], np.arange(8))
-    for f in ref.files:
-        assert np.array_equal(np.asarray(getattr(r, f)), ref[f]), f
-    # the user's own flag wins; the opt-out adds nothing (as if jax had not started yet)
-    monkeypatch.setattr(devices, "backend_started", lambda: False)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    assert devices.set_cpu_codegen() == [] and os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
-    monkeypatch.setenv("JAXFID_XLA_FLAGS", "0")
-    assert devices.set_cpu_codegen() == []
-    monkeypatch.setenv("JAXFID_XLA_FLAGS", "1")
-    if devices.CPU_XLA_FLAGS_JAXLIB[0] <= devices._jaxlib_version() < devices.CPU_XLA_FLAGS_JAXLIB[1]:
-        assert devices.set_cpu_codegen() == list(devices.CPU_XLA_FLAGS)
-        assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", *devices.CPU_XLA_FLAGS]

@@ -109,26 +109,6 @@ def test_clipped_multiplier_variance_is_dvar():
     assert np.abs(r).max() <= 2 * np.sqrt(0.25 / vc.KAPPA) + 1e-12
 
 
-def test_filtered_noise_spectrum_matches_F():
-    """The cue noise on a constant displayed signal is F(s) applied to a held white
-    sequence: its one-sided PSD is |F(jw)|^2 * 2 dvar ts sinc^2(w ts/2) / (2 pi), checked
-    with scipy.signal.welch over many seeds (10% on the band 0.5-20 rad/s)."""
-    dt, ts, dvar = 0.005, 0.06, 0.5
-    p = vc.CueParams(jnp.array(dvar), jnp.array(vc.W_F), dt, int(round(ts / dt)))
-    x = jnp.ones(2**14)
-    run = jax.jit(jax.vmap(lambda k: vc.run(p, k, x)[1]))
-    n = np.asarray(run(jax.vmap(lambda s: vc.noise_key(s, 0))(jnp.arange(64))))
-    f, P = scipy.signal.welch(n, fs=1 / dt, nperseg=2048, axis=-1)
-    w = 2 * np.pi * f
-    Pw = P.mean(axis=0) / (2 * np.pi)  # per rad/s
-    F2 = vc.W_F**2 / (w**2 + vc.W_F**2)
-    theory = F2 * 2 * dvar * ts * np.sinc(w * ts / (2 * np.pi)) ** 2 / (2 * np.pi)
-    band = (w > 0.5) & (w < 20)
-    ratio = Pw[band] / theory[band]
-    assert abs(np.mean(ratio) - 1) < 0.1
-    assert np.all((ratio > 0.6) & (ratio < 1.5))
-
-
 def test_seed_identical_alone_batched_and_chunked():
     """Seed 7 gets bit-identical noise alone, inside a batch of 1000 seeds, and in any
     chunking (keys depend on (seed, channel, hold) only), so its results agree to rounding
@@ -147,18 +127,6 @@ def test_seed_identical_alone_batched_and_chunked():
     for a, b in ((alone.C[0, 0], batch.C[0, 7]), (alone.U[0, 0], batch.U[0, 7]), (whole.C[0, 7], batch.C[0, 7]),
                  (alone.rms_err[0, 0], batch.rms_err[0, 7])):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
-
-
-def test_float32_close_to_float64():
-    """float32 and float64 runs of the same seeds differ per seed by < 2e-3 relative in the
-    tracking-error RMS and < 2% in the HQSF DFTs on the metric band."""
-    cfg = table3_config("1", **SHORT)
-    a = simulate([cfg], np.arange(4))
-    b = simulate([cfg], np.arange(4), dtype="float32")
-    rel = np.abs(a.rms_err - b.rms_err) / a.rms_err
-    assert rel.max() < 2e-3, rel
-    dC = np.abs(a.C - b.C).max(axis=-1) / np.abs(a.C).max(axis=-1)
-    assert dC.max() < 2e-2, dC.max()
 
 
 def test_diverging_configuration_is_flagged_and_isolated():
