@@ -11,6 +11,7 @@ Delays and the hold period must be whole numbers of steps at ``dt``; a value tha
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from dataclasses import dataclass, fields
@@ -19,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["SimConfig", "TABLE3", "PAPER_METRIC", "table3_config", "load_config", "config_from_dict",
-           "config_to_dict", "whole_steps", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES", "METRIC_OMEGA", "BAND"]
+           "config_to_dict", "config_to_toml", "whole_steps",
+           "MAX_DELAY_S", "MAX_HOLD_S", "MAX_DURATION_S", "MAX_LEAD_IN_S", "DT_RANGE", "PADE_ORDER_RANGE", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES", "METRIC_OMEGA", "BAND"]
 
 # -- constants every layer shares (config imports nothing from jaxfid) ---------------------
 #: [P] Table 1 motion systems
@@ -34,6 +36,25 @@ METRIC_OMEGA = np.round(np.arange(0.1, 10.0 + 1e-9, 0.05), 10)
 #: [R] the metric's integration band, rad/s (SPEC 8)
 BAND = (0.1, 10.0)
 
+# -- [R] sane ranges for the timing fields (docs/model.md, "Allowed ranges") ----------------
+#: [R] longest delay del_m, del_v, tau0 (s): 8x the longest Table 3 delay (0.125 s), 5x the
+#: pilot's tau0.  The linear stability check and the rollout's delay registers grow with the
+#: delay in steps; a delay typed in milliseconds (``del_v = 80``) is refused, not run.
+MAX_DELAY_S = 1.0
+#: [R] longest cue sample-and-hold period ts (s): a 2 Hz visual update (the paper's is 0.06 s).
+MAX_HOLD_S = 0.5
+#: [R] longest run after t = 0 (s): 10x the 60 s default.
+MAX_DURATION_S = 600.0
+#: [R] longest lead-in before t = 0 (s): the commands' advance is searched in [0, lead_in]
+#: (0.54 s is used, SPEC 7).
+MAX_LEAD_IN_S = 5.0
+#: [R] allowed time step (s), inclusive: the tests use 0.0025-0.01; 0.02 keeps pi/dt above
+#: the 50 rad/s command filter (w_h), 0.001 keeps a 1 s delay at 1000 registers per line.
+DT_RANGE = (1e-3, 0.02)
+#: [R] allowed Pade order of tau0 in the inverse dynamics, inclusive: orders 7-9 fail the
+#: inverse design's hidden-mode removal numerically (measured), 0 would drop tau0 from P.
+PADE_ORDER_RANGE = (1, 6)
+
 
 def whole_steps(name: str, value: float, dt: float, *, minimum: int = 0) -> int:
     """``value / dt`` as an int, or ValueError naming ``name`` if it is not whole."""
@@ -45,6 +66,71 @@ def whole_steps(name: str, value: float, dt: float, *, minimum: int = 0) -> int:
     if k < minimum:
         raise ValueError(f"{name} = {value} s must be at least {minimum} step(s) of dt = {dt} s")
     return k
+
+
+def _is_real(v) -> bool:
+    """A real number that is not a bool (TOML/JSON ``true`` is not 1.0 here)."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_range(name: str, v: float, lo: float, hi: float, bound: str, *, what: str = "time",
+                 run: float | None = None) -> None:
+    """ValueError naming ``name`` and the allowed range ``[lo, hi]`` s (``bound`` names the [R]
+    constant; ``run``: the duration, which also caps ``hi``)."""
+    if lo <= v <= hi:
+        return
+    why = f"{bound} [R]" if run is None or hi < run else f"no longer than the run, duration = {run:g} s"
+    raise ValueError(f"{name} = {v!r} s is outside the allowed range: {name} must be a {what} >= {lo:g} s "
+                     f"and <= {hi:g} s ({why})")
+
+
+def _motion_overrides(mo, where: str) -> tuple:
+    """``motion_overrides`` as sorted ``((axis, shorthand), ...)``: from a table {axis =
+    shorthand} or a list of [axis, shorthand] pairs (what :func:`config_to_dict` and JSON
+    give); each a known axis, at most once, and a proper transfer function."""
+    if isinstance(mo, dict):
+        items = list(mo.items())
+    elif isinstance(mo, (list, tuple)):
+        items = []
+        for it in mo:
+            if not (isinstance(it, (list, tuple)) and len(it) == 2):
+                raise ValueError(f"{where}: expected a table {{axis = shorthand}} or [axis, shorthand] pairs, got {it!r}")
+            items.append(tuple(it))
+    else:
+        raise ValueError(f"{where}: expected a table {{axis = shorthand}} or [axis, shorthand] pairs, got {mo!r}")
+    seen = set()
+    for ax, txt in items:
+        if ax not in AXES:
+            raise ValueError(f"{where}.{ax}: unknown axis; expected one of {AXES}")
+        if ax in seen:
+            raise ValueError(f"{where}.{ax}: given more than once")
+        seen.add(ax)
+        if not isinstance(txt, str):
+            raise ValueError(f"{where}.{ax}: expected a shorthand string such as '0.4(0)^2/[0.707,0.5]', got {txt!r}")
+        _check_filter(txt, f"{where}.{ax}")
+    return tuple(sorted((str(a), t) for a, t in items))
+
+
+def _check_filter(txt: str, where: str) -> None:
+    """Parse a motion filter's shorthand and refuse an improper one (a motion filter W(s)
+    must be proper: numerator degree <= denominator degree).  The parser is the model's
+    (imported here, at call time, so that importing config imports nothing from jaxfid)."""
+    from .model.notation import parse
+
+    try:
+        tf = parse(txt)
+    except (ValueError, TypeError, ZeroDivisionError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    num = np.trim_zeros(np.atleast_1d(np.asarray(tf.num[0][0], float)), "f")
+    den = np.trim_zeros(np.atleast_1d(np.asarray(tf.den[0][0], float)), "f")
+    nn, nd = max(num.size - 1, 0), max(den.size - 1, 0)
+    if num.size and nn > nd:
+        raise ValueError(f"{where}: {txt!r} is not proper (numerator degree {nn} > denominator degree {nd}); "
+                         f"a motion filter needs numerator degree <= denominator degree")
 
 
 @dataclass(frozen=True)
@@ -127,38 +213,59 @@ class SimConfig:
     growth_start: float = 15.0
 
     def __post_init__(self):
+        # types first (a bool is not a number here, a float is not an integer), then ranges
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name must be a non-empty string, got {self.name!r}")
+        for nm in ("motion", "heave_yfs", "roll_cue_on"):
+            if not isinstance(getattr(self, nm), str):
+                raise ValueError(f"{nm} must be a string, got {getattr(self, nm)!r}")
         if self.motion not in MOTION_KINDS:
             raise ValueError(f"motion: unknown motion kind {self.motion!r}; expected one of {MOTION_KINDS}")
-        if len(self.dvar) != len(CHANNELS):
+        if isinstance(self.dvar, (str, bytes)) or not hasattr(self.dvar, "__len__") or len(self.dvar) != len(CHANNELS):
             raise ValueError(f"dvar must have {len(CHANNELS)} values {CHANNELS}, got {self.dvar!r}")
         for ch, v in zip(CHANNELS, self.dvar):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (_is_real(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"dvar[{ch}] must be a finite number >= 0, got {v!r}")
-        for nm in ("ts", "dt", "duration", "w_f", "clip", "bound", "w_q", "w_h"):
+        object.__setattr__(self, "dvar", tuple(self.dvar))
+        for nm in ("cues", "noise", "lateral_text_reading"):
+            if not isinstance(getattr(self, nm), (bool, np.bool_)):
+                raise ValueError(f"{nm} must be true or false, got {getattr(self, nm)!r}")
+        for nm in ("ts", "del_m", "del_v", "dt", "duration", "lead_in", "tau0", "w_f", "clip", "bound", "w_q",
+                   "w_h", "growth_rate", "growth_window", "growth_start"):
             v = getattr(self, nm)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{nm} must be a finite number > 0, got {v!r}")
-        for nm in ("del_m", "del_v", "lead_in"):
-            v = getattr(self, nm)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{nm} must be a finite delay >= 0 s, got {v!r}")
-        whole_steps("del_m", self.del_m, self.dt)
-        whole_steps("del_v", self.del_v, self.dt)
-        whole_steps("ts", self.ts, self.dt, minimum=1)
-        whole_steps("lead_in", self.lead_in, self.dt)
-        if not (isinstance(self.tau0, (int, float)) and math.isfinite(self.tau0)):
-            raise ValueError(f"tau0 must be a finite number, got {self.tau0!r}")
-        whole_steps("tau0", self.tau0, self.dt, minimum=1)
+            if not (_is_real(v) and math.isfinite(v)):
+                raise ValueError(f"{nm} must be a finite number, got {v!r}")
+        p = self.pade_order
+        lo, hi = PADE_ORDER_RANGE
+        if not (_is_int(p) and lo <= p <= hi):
+            raise ValueError(f"pade_order must be an integer in {lo}..{hi} [R: PADE_ORDER_RANGE], got {p!r}")
+        for nm in ("w_f", "clip", "bound", "w_q", "w_h", "growth_rate"):
+            if not getattr(self, nm) > 0:
+                raise ValueError(f"{nm} must be > 0, got {getattr(self, nm)!r}")
+        if not self.growth_start >= 0:
+            raise ValueError(f"growth_start must be >= 0 s, got {self.growth_start!r}")
+        if not 0 < self.growth_window <= 1:
+            raise ValueError(f"growth_window must be in (0, 1], got {self.growth_window}")
+        # the time grid: dt, then every timing field a whole number of steps within its range
+        lo, hi = DT_RANGE
+        _check_range("dt", self.dt, lo, hi, "DT_RANGE", what="time step")
+        _check_range("duration", self.duration, self.dt, MAX_DURATION_S, "MAX_DURATION_S", what="run length")
         whole_steps("duration", self.duration, self.dt, minimum=1)
+        _check_range("lead_in", self.lead_in, 0.0, MAX_LEAD_IN_S, "MAX_LEAD_IN_S", what="delay")
+        whole_steps("lead_in", self.lead_in, self.dt)
+        _check_range("ts", self.ts, self.dt, min(MAX_HOLD_S, self.duration), "MAX_HOLD_S", what="hold period",
+                     run=self.duration)
+        whole_steps("ts", self.ts, self.dt, minimum=1)
+        for nm in ("del_m", "del_v", "tau0"):
+            v = getattr(self, nm)
+            _check_range(nm, v, self.dt if nm == "tau0" else 0.0, min(MAX_DELAY_S, self.duration), "MAX_DELAY_S",
+                         what="delay", run=self.duration)
+            whole_steps(nm, v, self.dt, minimum=1 if nm == "tau0" else 0)
         if self.heave_yfs not in ("first_order", "literal"):
             raise ValueError(f"heave_yfs must be 'first_order' or 'literal', got {self.heave_yfs!r}")
         if self.roll_cue_on not in ("error", "phi_visual"):
             raise ValueError(f"roll_cue_on must be 'error' or 'phi_visual', got {self.roll_cue_on!r}")
-        for ax, _ in self.motion_overrides:
-            if ax not in AXES:
-                raise ValueError(f"motion_overrides: unknown axis {ax!r}; expected one of {AXES}")
-        if not 0 < self.growth_window <= 1:
-            raise ValueError(f"growth_window must be in (0, 1], got {self.growth_window}")
+        object.__setattr__(self, "motion_overrides", _motion_overrides(self.motion_overrides, "motion_overrides"))
 
     # derived ---------------------------------------------------------------------
     @property
@@ -263,18 +370,7 @@ def config_from_dict(d: dict, *, where: str = "config") -> SimConfig:
             raise ValueError(f"{where}.dvar: expected a number or a list of {len(CHANNELS)} numbers {CHANNELS}")
     start["dvar"] = tuple(dvar)
     if "motion_overrides" in d:
-        mo = d.pop("motion_overrides")
-        if not isinstance(mo, dict):
-            raise ValueError(f"{where}.motion_overrides: expected a table {{axis = shorthand}}")
-        for ax, txt in mo.items():
-            if ax not in AXES:
-                raise ValueError(f"{where}.motion_overrides.{ax}: unknown axis; expected one of {AXES}")
-            from .model.notation import parse
-            try:
-                parse(txt)
-            except ValueError as exc:
-                raise ValueError(f"{where}.motion_overrides.{ax}: {exc}") from None
-        start["motion_overrides"] = tuple(sorted(mo.items()))
+        start["motion_overrides"] = _motion_overrides(d.pop("motion_overrides"), f"{where}.motion_overrides")
     for k, v in d.items():
         if k not in _FIELD_TYPES or k == "dvar":
             raise ValueError(f"{where}.{k}: unknown key; known keys: {sorted(set(_FIELD_TYPES) | {'base', 'dvar_pos', 'dvar_rate'})}")
@@ -297,22 +393,66 @@ def config_from_dict(d: dict, *, where: str = "config") -> SimConfig:
 
 
 def config_to_dict(cfg: SimConfig) -> dict:
+    """Every field of ``cfg`` (``dvar`` a tuple, ``motion_overrides`` ``((axis, shorthand), ...)``);
+    :func:`config_from_dict` takes it back, also after a JSON round trip (lists for tuples)."""
     d = dataclasses.asdict(cfg)
     d["dvar"] = tuple(cfg.dvar)
     d["motion_overrides"] = tuple(tuple(x) for x in cfg.motion_overrides)
     return d
 
 
+def _toml_value(v) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string: JSON's escapes are TOML's
+    if _is_int(v):
+        return str(int(v))
+    if _is_real(v):
+        return repr(float(v))
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"config_to_toml: cannot write {v!r}")
+
+
+def config_to_toml(cfg: SimConfig) -> str:
+    """``cfg`` as a TOML file in the schema :func:`load_config` reads (every field written,
+    floats as ``repr``: :func:`load_config` gives back an equal SimConfig)."""
+    d = config_to_dict(cfg)
+    mo = d.pop("motion_overrides")
+    lines = [f"{k} = {_toml_value(v)}" for k, v in d.items()]
+    if mo:
+        lines += ["", "[motion_overrides]"] + [f"{a} = {_toml_value(t)}" for a, t in mo]
+    return "\n".join(lines) + "\n"
+
+
 def load_config(name_or_path: str) -> SimConfig:
-    """A Table 3 name (``nominal``, ``1``..``13``) or a TOML file in the SimConfig schema."""
+    """A Table 3 name (``nominal``, ``1``..``13``), a TOML file in the SimConfig schema, or a
+    JSON file holding such a table: a :func:`config_to_dict` dict, or a dict whose
+    ``config`` entry is one (the ``summary.json`` that ``jaxfid simulate`` writes)."""
     s = str(name_or_path)
     if s in TABLE3:
         return table3_config(s)
     p = Path(s)
-    if not p.exists():
-        raise ValueError(f"config: {s!r} is neither a Table 3 name (nominal, 1..13) nor an existing TOML file")
+    if not p.is_file():
+        raise ValueError(f"config: {s!r} is neither a Table 3 name (nominal, 1..13) nor an existing TOML or JSON file")
+    text = p.read_text()
+    if p.suffix.lower() == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"config file {p}: malformed JSON: {exc}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"config file {p}: expected a JSON object, got {type(data).__name__}")
+        if isinstance(data.get("config"), dict):
+            return config_from_dict(data["config"], where=f"{p}:config")
+        if isinstance(data.get("configs"), dict):
+            raise ValueError(f"config file {p}: holds several configurations ({', '.join(data['configs'])}); "
+                             f"pass one of them as a Table 3 name or in its own file")
+        data.setdefault("name", p.stem)
+        return config_from_dict(data, where=str(p))
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"config file {p}: malformed TOML: {exc}") from None
     if "config" in data and isinstance(data["config"], dict) and len(data) == 1:

@@ -10,6 +10,7 @@ on p (the row labels of Table 1), and the vestibular sensor itself is unity.
 from __future__ import annotations
 
 import control
+import numpy as np
 
 from ..config import AXES, MOTION_KINDS
 from .notation import parse
@@ -55,5 +56,13 @@ def motion_filter(kind: str, axis: str, overrides: dict | None = None) -> contro
     check_kind(kind)
     if axis not in AXES:
         raise ValueError(f"motion: unknown axis {axis!r}; expected one of {AXES}")
-    text = (overrides or {}).get(axis, TABLE1[kind][axis])
-    return parse(text)
+    over = axis in (overrides or {})
+    text = overrides[axis] if over else TABLE1[kind][axis]
+    tf = parse(text)
+    nn = len(np.trim_zeros(np.atleast_1d(tf.num[0][0]), "f")) - 1
+    nd = len(np.trim_zeros(np.atleast_1d(tf.den[0][0]), "f")) - 1
+    if nn > nd:
+        where = f"motion_overrides.{axis}" if over else f"motion {kind!r} {axis}"
+        raise ValueError(f"{where}: {text!r} is not proper (numerator degree {nn} > denominator degree {nd}); "
+                         f"a motion filter needs numerator degree <= denominator degree")
+    return tf
