@@ -4,7 +4,11 @@
     Its state -- LTI states, every delay register, the held values -- evolves by one map
     at the sampling step and another at the other steps; the one-period map
     ``Phi = F^(N-1) F_s`` has every eigenvalue inside the unit circle iff the loop is
-    stable.
+    stable.  Up to ``DENSE_MAX_STATES`` [R] states Phi is formed and all its eigenvalues
+    computed (``numpy.linalg.eigvals``: every Table 3 configuration, 105-263 states); above
+    it (long delays: one register per step per line) Phi is never formed: ARPACK
+    (``scipy.sparse.linalg.eigs``) finds its largest-magnitude eigenvalues through a
+    ``LinearOperator`` that applies the sparse one-step maps N times.
 (b) **simulated**: the fraction of seeds whose state left the bound or whose envelope grew
     faster than ``growth_rate`` (1/s) over the last ``growth_window`` of the run.
 
@@ -16,10 +20,40 @@ finite run.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 from ..discrete import EXT_SIGNALS, OUT_SIGNALS, DiscreteModel
 
-__all__ = ["step_maps", "period_map", "linear_verdict", "discrete_statespace", "envelope_growth", "simulated_verdict", "combined_status"]
+__all__ = ["DENSE_MAX_STATES", "ARPACK_K", "ARPACK_TOL", "state_count", "step_maps", "step_maps_sparse", "period_map",
+           "period_operator", "linear_verdict", "discrete_statespace", "envelope_growth", "simulated_verdict", "combined_status"]
+
+
+#: [R] largest state count (LTI states + delay registers + held values) whose one-period map
+#: is formed and fully eigendecomposed; above it ARPACK on the period map as an operator.
+#: Dense eigvals cost ~ 10 n^3 flops and 2 n^2 doubles (1000 states: ~0.5 s, 16 MB).
+DENSE_MAX_STATES = 1000
+#: [R] eigenvalues ARPACK converges (largest magnitude first; the spectral radius is their
+#: largest modulus) and its relative tolerance.
+ARPACK_K = 6
+ARPACK_TOL = 1e-12
+
+
+def _register_offsets(md: DiscreteModel):
+    off = md.layout.n
+    wf_off, rf_off = [], []
+    for k in md.n_wf:
+        wf_off.append(off)
+        off += int(k)
+    for k in md.n_rf:
+        rf_off.append(off)
+        off += int(k)
+    return wf_off, rf_off, off, off + md.layout.n_hold
+
+
+def state_count(md: DiscreteModel) -> int:
+    """Dimension of the linear verdict's state z = [x, registers, held]."""
+    return _register_offsets(md)[3]
 
 
 def step_maps(md: DiscreteModel, sample: bool):
@@ -116,12 +150,133 @@ def period_map(md: DiscreteModel) -> np.ndarray:
     return np.linalg.matrix_power(F, md.layout.period - 1) @ Fs
 
 
-def linear_verdict(md: DiscreteModel) -> dict:
-    """``{'stable': bool, 'spectral_radius': float, 'growth_per_s': float}``."""
-    ev = np.linalg.eigvals(period_map(md))
+def step_maps_sparse(md: DiscreteModel, sample: bool) -> scipy.sparse.csr_matrix:
+    """The ``F`` of :func:`step_maps` as a sparse matrix, built without a dense nz x nz
+    array: the LTI rows ``[Ad 0] + Bd Uz``, the read-first line inputs ``[C 0] + D Uz``
+    and the held values are rows of a sparse ``Uz`` (u = Uz z), the registers shifts."""
+    lay = md.layout
+    n, nh = lay.n, lay.n_hold
+    wf_off, rf_off, h_off, nz = _register_offsets(md)
+    s_wf, s_rf, s_held, _, _ = lay.u_slices()
+    m = lay.m
+    sp = scipy.sparse
+    Cw = md.C[md.wf_in_rows]
+
+    def rows(parts, nrows):  # [(row, col, val)] -> csr (nrows, nz)
+        if not parts:
+            return sp.csr_matrix((nrows, nz))
+        r, c, v = (np.concatenate(a) for a in zip(*parts))
+        return sp.csr_matrix((v, (r, c)), shape=(nrows, nz))
+
+    def dense_left(M):  # (k, n) acting on x: [M 0]
+        k = M.shape[0]
+        rr, cc = np.nonzero(np.ones((k, n), bool))
+        return (rr, cc, M[rr, cc])
+
+    # u = Uz z with the held part still empty
+    up = []
+    for i, k in enumerate(md.n_wf):
+        k = int(k)
+        if k == 0:
+            r, c, v = dense_left(Cw[i:i + 1])
+            up.append((r + s_wf.start + i, c, v))
+        else:
+            up.append((np.array([s_wf.start + i]), np.array([wf_off[i] + k - 1]), np.array([1.0])))
+    for i, k in enumerate(md.n_rf):
+        up.append((np.array([s_rf.start + i]), np.array([rf_off[i] + int(k) - 1]), np.array([1.0])))
+    Uz = rows(up, m)
+    if nh:
+        if sample:
+            Ch = md.C[md.hold_in_rows]
+            Dh = md.D[md.hold_in_rows]
+            inv = np.linalg.inv(np.eye(nh) - Dh[:, s_held])
+            r, c, v = dense_left(Ch)
+            rhs = rows([(r, c, v)], nh) + sp.csr_matrix(Dh) @ Uz  # Uz's held rows are still zero
+            Hz = sp.csr_matrix(inv) @ rhs
+        else:
+            Hz = rows([(np.arange(nh), h_off + np.arange(nh), np.ones(nh))], nh)
+        Uz = Uz.tolil()
+        Uz[s_held.start:s_held.stop] = Hz
+        Uz = Uz.tocsr()
+    r, c, v = dense_left(md.Ad)
+    top = rows([(r, c, v)], n) + sp.csr_matrix(md.Bd) @ Uz
+    blocks = [top]
+    for i, k in enumerate(md.n_wf):
+        k = int(k)
+        if k == 0:
+            continue
+        r, c, v = dense_left(Cw[i:i + 1])
+        parts = [(r, c, v)]
+        if k > 1:
+            parts.append((np.arange(1, k), wf_off[i] + np.arange(k - 1), np.ones(k - 1)))
+        blocks.append(rows(parts, k))
+    Crf, Drf = md.C[md.rf_in_rows], md.D[md.rf_in_rows]
+    for i, k in enumerate(md.n_rf):
+        k = int(k)
+        r, c, v = dense_left(Crf[i:i + 1])
+        first = rows([(r, c, v)], 1) + sp.csr_matrix(Drf[i:i + 1]) @ Uz
+        parts = [(np.arange(1, k), rf_off[i] + np.arange(k - 1), np.ones(k - 1))] if k > 1 else []
+        blocks.append(first)
+        if parts:
+            blocks.append(rows(parts, k)[1:])
+    if nh:
+        blocks.append(Uz[s_held.start:s_held.stop])
+    F = sp.vstack(blocks, format="csr")
+    F.eliminate_zeros()
+    assert F.shape == (nz, nz), (F.shape, nz)
+    return F
+
+
+def period_operator(md: DiscreteModel) -> scipy.sparse.linalg.LinearOperator:
+    """The one-period map as a ``LinearOperator``: ``v -> F^(N-1) F_s v`` applied step by
+    step with the sparse one-step maps (Phi itself is never formed)."""
+    N = md.layout.period
+    F = step_maps_sparse(md, False)
+    Fs = step_maps_sparse(md, True) if md.layout.n_hold else F
+
+    def mv(v):
+        z = Fs @ np.ravel(v)
+        for _ in range(N - 1):
+            z = F @ z
+        return z
+
+    nz = F.shape[0]
+    return scipy.sparse.linalg.LinearOperator((nz, nz), matvec=mv, dtype=float)
+
+
+def linear_verdict(md: DiscreteModel, *, method: str = "auto") -> dict:
+    """``{'stable': bool, 'spectral_radius': float, 'growth_per_s': float, 'method': str,
+    'states': int}``.
+
+    ``method``: 'dense' (every eigenvalue of the formed one-period map), 'iterative'
+    (ARPACK, the ``ARPACK_K`` largest-magnitude eigenvalues of the period map applied as an
+    operator) or 'auto' (dense up to ``DENSE_MAX_STATES`` states [R]).  The growth rate is
+    ln(spectral radius) / ts.
+    """
+    if method not in ("auto", "dense", "iterative"):
+        raise ValueError(f"linear_verdict: method must be 'auto', 'dense' or 'iterative', got {method!r}")
+    nz = state_count(md)
+    if method == "auto":
+        method = "dense" if nz <= DENSE_MAX_STATES else "iterative"
+    if method == "iterative" and nz < ARPACK_K + 2:
+        method = "dense"  # ARPACK needs k < n - 1
+    if method == "dense":
+        ev = np.linalg.eigvals(period_map(md))
+    else:
+        op = period_operator(md)
+        v0 = np.random.default_rng(0).standard_normal(nz)  # fixed start: reproducible
+        ncv = min(nz - 1, max(4 * ARPACK_K + 1, 40))
+        try:
+            ev = scipy.sparse.linalg.eigs(op, k=ARPACK_K, which="LM", v0=v0, ncv=ncv, tol=ARPACK_TOL,
+                                          maxiter=max(1000, 10 * nz), return_eigenvectors=False)
+        except scipy.sparse.linalg.ArpackNoConvergence as exc:
+            if exc.eigenvalues.size == 0:
+                raise RuntimeError(f"linear_verdict: ARPACK did not converge on the {nz}-state period map") from None
+            ev = exc.eigenvalues
     rho = float(np.abs(ev).max())
     T = md.cfg.dt * md.layout.period
-    return {"stable": bool(rho < 1.0), "spectral_radius": rho, "growth_per_s": float(np.log(rho) / T)}
+    return {"stable": bool(rho < 1.0), "spectral_radius": rho, "growth_per_s": float(np.log(rho) / T),
+            "method": method, "states": int(nz)}
 
 
 def discrete_statespace(md: DiscreteModel):
