@@ -31,7 +31,7 @@ __all__ = ["DENSE_MAX_STATES", "ARPACK_K", "ARPACK_TOL", "state_count", "step_ma
 
 #: [R] largest state count (LTI states + delay registers + held values) whose one-period map
 #: is formed and fully eigendecomposed; above it ARPACK on the period map as an operator.
-#: Dense eigvals cost ~ 10 n^3 flops and 2 n^2 doubles (1000 states: ~0.5 s, 16 MB).
+#: Dense costs ~ 10 n^3 flops and a few n^2 doubles (1011 states: 2 s, 41 MB peak, measured).
 DENSE_MAX_STATES = 1000
 #: [R] eigenvalues ARPACK converges (largest magnitude first; the spectral radius is their
 #: largest modulus) and its relative tolerance.
