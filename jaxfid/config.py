@@ -5,7 +5,10 @@ the reconstruction switches of SPEC 4-8.  The pilot model itself is frozen at no
 (Table 2, K_PF solved once) for every configuration [P].
 
 Delays and the hold period must be whole numbers of steps at ``dt``; a value that is not
-(to a relative tolerance of 1e-9) is refused, never rounded silently.
+(to a relative tolerance of 1e-9) is refused, never rounded silently.  Every field is
+type- and range-checked when a SimConfig is made (a bool is not a number, a float is not
+an integer; timing fields within the [R] bounds below, delays no longer than the run):
+the ValueError names the field and the allowed range (docs/model.md, "Allowed ranges").
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["SimConfig", "TABLE3", "PAPER_METRIC", "table3_config", "load_config", "config_from_dict",
-           "config_to_dict", "config_to_toml", "whole_steps",
-           "MAX_DELAY_S", "MAX_HOLD_S", "MAX_DURATION_S", "MAX_LEAD_IN_S", "DT_RANGE", "PADE_ORDER_RANGE", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES", "METRIC_OMEGA", "BAND"]
+           "config_to_dict", "config_to_toml", "whole_steps", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES",
+           "METRIC_OMEGA", "BAND", "MAX_DELAY_S", "MAX_HOLD_S", "MAX_DURATION_S", "MAX_LEAD_IN_S", "DT_RANGE",
+           "PADE_ORDER_RANGE"]
 
 # -- constants every layer shares (config imports nothing from jaxfid) ---------------------
 #: [P] Table 1 motion systems

@@ -136,7 +136,8 @@ def test_snell_commands_close_to_noncausal_exact_inversion():
     loop."""
     from jaxfid.config import table3_config
     from jaxfid.model.inverse import noncausal_commands
-    from jaxfid.kernel.rollout import commands_for, simulate
+    from jaxfid.discrete import commands_for
+    from jaxfid.studies.engine import simulate
 
     cfg = table3_config("nominal", cues=False, duration=30.0)
     nc = noncausal_commands(cfg.steps, cfg.dt, cfg.lead_in)
