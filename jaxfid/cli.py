@@ -102,7 +102,10 @@ def cmd_simulate(args) -> int:
     from .studies.store import check_memory, check_out_dir, versions, write_json, write_npz
     from .studies.study import evaluate
 
+    from .model.motion import check_overrides
+
     cfg = load_config(args.config)
+    check_overrides(cfg.motion, cfg.motion_overrides, where=str(args.config))
     if args.no_noise:
         cfg = replace(cfg, noise=False)
     if args.no_cues:
@@ -525,9 +528,16 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"jaxfid: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    import warnings
+
     ap = build_parser()
     args = ap.parse_args(argv)
+    warnings.showwarning = _show_warning  # one line, no source location, for the user
     try:
         from .runtime import configure, configured
 

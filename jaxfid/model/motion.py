@@ -10,11 +10,12 @@ on p (the row labels of Table 1), and the vestibular sensor itself is unity.
 from __future__ import annotations
 
 import control
+import numpy as np
 
 from ..config import AXES, MOTION_KINDS
 from .notation import parse
 
-__all__ = ["MOTION_KINDS", "AXES", "AXIS_SIGNAL", "TABLE1", "motion_filter", "check_kind"]
+__all__ = ["MOTION_KINDS", "AXES", "AXIS_SIGNAL", "TABLE1", "motion_filter", "check_kind", "check_overrides"]
 
 #: [R] vehicle signal each motion axis acts on.
 AXIS_SIGNAL = {"vertical": "hddot", "lateral": "yddot", "roll": "p"}
@@ -55,10 +56,27 @@ def motion_filter(kind: str, axis: str, overrides: dict | None = None) -> contro
     check_kind(kind)
     if axis not in AXES:
         raise ValueError(f"motion: unknown axis {axis!r}; expected one of {AXES}")
-    over = (overrides or {})
-    text = over.get(axis, TABLE1[kind][axis])
-    try:
-        return parse(text)
-    except ValueError as exc:  # the shorthand is checked where it is read (config imports no model code)
-        where = f"motion_overrides.{axis}" if axis in over else f"motion {kind!r}, axis {axis}"
+    over = axis in (overrides or {})
+    text = overrides[axis] if over else TABLE1[kind][axis]
+    where = f"motion_overrides.{axis}" if over else f"motion {kind!r} {axis}"
+    try:  # the shorthand is read (and checked) here: config imports no model code
+        tf = parse(text)
+    except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
+    nn = len(np.trim_zeros(np.atleast_1d(tf.num[0][0]), "f")) - 1
+    nd = len(np.trim_zeros(np.atleast_1d(tf.den[0][0]), "f")) - 1
+    if nn > nd:
+        raise ValueError(f"{where}: {text!r} is not proper (numerator degree {nn} > denominator degree {nd}); "
+                         f"a motion filter needs numerator degree <= denominator degree")
+    return tf
+
+
+def check_overrides(kind: str, overrides, where: str = "") -> None:
+    """Read every motion-filter override of a configuration (syntax, properness) so that a
+    bad one is refused before anything runs, naming ``where`` (a file) and
+    ``motion_overrides.<axis>``."""
+    for ax in dict(overrides):
+        try:
+            motion_filter(kind, ax, dict(overrides))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}" if where else str(exc)) from None

@@ -72,7 +72,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import CHANNELS, METRIC_OMEGA, TABLE3, SimConfig, config_from_dict, config_to_dict, load_config, table3_config
+from ..config import BAND, CHANNELS, METRIC_OMEGA, TABLE3, SimConfig, config_from_dict, config_to_dict, load_config, table3_config
 from ..model.motion import AXES, TABLE1
 from .store import RESULT_COLUMNS, cell, check_memory, chunk_done, csv_text, load_chunk, save_chunk, versions, write_npz, write_text
 
@@ -318,6 +318,14 @@ def _apply(kw: dict, assignments, where: str) -> SimConfig:
 
 
 def _base_config(base, where: str) -> SimConfig:
+    from ..model.motion import check_overrides
+
+    cfg = _base_config_unchecked(base, where)
+    check_overrides(cfg.motion, cfg.motion_overrides, where=where)
+    return cfg
+
+
+def _base_config_unchecked(base, where: str) -> SimConfig:
     if isinstance(base, SimConfig):
         return base
     if isinstance(base, str) and base not in TABLE3 and (base.endswith(".toml") or base.endswith(".json")
@@ -800,8 +808,12 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     """
     from .engine import Chunk, execute
 
+    from ..estimate.metric import check_duration
+
     study = as_study(study)
     out = Path(out_dir)
+    for d in sorted({c.duration for c in study.configs}):
+        check_duration(d, study.band, stacklevel=3)
     check_memory(study_memory_bytes(study), max_memory_mb=max_memory_mb, what=f"study {study.name!r}")
     pi, pc = _processes()
     if pi == 0:
@@ -1111,6 +1123,9 @@ def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bo
     if s.min() < 0 or s.max() >= MAX_SEED:
         raise ValueError(f"seeds must lie in [0, {MAX_SEED}) (the independent nominal ensemble starts at "
                          f"{NOMINAL_B_OFFSET}), got {s.min()}..{s.max()}")
+    from ..estimate.metric import check_duration
+
+    check_duration(cfg.duration, BAND if band is None else band, stacklevel=3)
     nom = _nominal_for(cfg)
     r = simulate([cfg, replace(nom, name="nominal"), replace(nom, name="nominal_B")], [s, s, s + NOMINAL_B_OFFSET],
                  dtype=dtype, records=records, progress=progress)

@@ -156,7 +156,8 @@ def format_table3(res: dict) -> str:
              f"{'roll':>6s} {'heave':>6s} {'mean [95% CI]':>22s} {'unst.fr':>7s} {'lin':>5s} {'paper':>8s}"]
     for r in res["rows"]:
         dv = f"{r['dvar_pos']:g}" + (f"/{r['dvar_rate']:g}" if r["dvar_rate"] != r["dvar_pos"] else "")
-        ci = "" if r["metric_mean"] is None else f"{r['metric_mean']:.3f} [{r['metric_ci_low']:.3f},{r['metric_ci_high']:.3f}]"
+        ci = "" if r["metric_mean"] is None else f"{r['metric_mean']:.3f}" + (
+            "" if r["metric_ci_low"] is None else f" [{r['metric_ci_low']:.3f},{r['metric_ci_high']:.3f}]")
         paper = "Unstable" if r["paper_metric"] is None else f"{r['paper_metric']:.2f}"
         lines.append(
             f"{r['config']:8s} {r['motion']:7s} {dv:9s} {f(r['del_m']):>6s} {f(r['del_v']):>6s} {r['status']:9s} "
