@@ -537,6 +537,7 @@ def main(argv=None) -> int:
 
     ap = build_parser()
     args = ap.parse_args(argv)
+    shown = warnings.showwarning
     warnings.showwarning = _show_warning  # one line, no source location, for the user
     try:
         from .runtime import configure, configured
@@ -548,6 +549,8 @@ def main(argv=None) -> int:
     except (ValueError, KeyError, FileNotFoundError, RuntimeError) as exc:
         print(f"jaxfid {args.cmd}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        warnings.showwarning = shown
 
 
 if __name__ == "__main__":
