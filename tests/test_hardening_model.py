@@ -164,7 +164,7 @@ def test_no_interval_below_min_seeds_and_the_min_is_justified():
     ("pade_order = -2\n", r"pade_order must be an integer in 1\.\.6.*-2"),
     ("pade_order = 8\n", r"pade_order must be an integer in 1\.\.6"),
     ("pade_order = true\n", r"pade_order: expected a number"),
-    ('[motion_overrides]\nroll = 3\n', r"motion_overrides\.roll: expected a transfer-function shorthand string"),
+    ('[motion_overrides]\nroll = 3\n', r"motion_overrides\.roll: expected a shorthand string"),
     ("motion_overrides = 3\n", r"motion_overrides: expected a table"),
     ("cues = 1\n", r"cues: expected true/false"),
     ("duration = true\n", r"duration: expected a number"),
@@ -277,6 +277,6 @@ def test_simulate_summary_feeds_back_in(tmp_path):
     c = tmp_path / "c.toml"
     c.write_text('base = "1"\nduration = 1.0\n[motion_overrides]\nroll = "0.4(0)^2/[0.707,0.6]"\n')
     cfg = load_config(str(c))
-    assert main(["simulate", "--config", str(c), "--seeds", "1", "--out", str(tmp_path / "o")]) == 0
+    assert main(["simulate", "--config", str(c), "--seeds", "2", "--out", str(tmp_path / "o")]) == 0
     back = load_config(str(tmp_path / "o" / "summary.json"))
     assert back == cfg and dict(back.motion_overrides)["roll"] == "0.4(0)^2/[0.707,0.6]"
