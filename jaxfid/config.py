@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["SimConfig", "TABLE3", "PAPER_METRIC", "table3_config", "load_config", "config_from_dict",
-           "config_to_dict", "whole_steps", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES", "METRIC_OMEGA", "BAND"]
+           "config_to_dict", "whole_steps", "CHANNELS", "CUE_CHANNELS", "MOTION_KINDS", "AXES", "METRIC_OMEGA", "BAND",
+           "WelchOptions", "WELCH_SEGMENT", "WELCH_WINDOWS", "PAIRINGS", "validate_pairing"]
 
 # -- constants every layer shares (config imports nothing from jaxfid) ---------------------
 #: [P] Table 1 motion systems
@@ -33,6 +34,14 @@ CHANNELS = tuple(CUE_CHANNELS)  # phi_e, y_e, ydot_e, h_e, hdot_e
 METRIC_OMEGA = np.round(np.arange(0.1, 10.0 + 1e-9, 0.05), 10)
 #: [R] the metric's integration band, rad/s (SPEC 8)
 BAND = (0.1, 10.0)
+#: [R] Welch segment of the paper's per-record estimator (``metric_paper``, issue 13), s:
+#: the maneuver's length, chosen a priori
+WELCH_SEGMENT = 10.0
+#: windows of the paper's estimator: scipy's periodic Hann [R, default] or rectangular
+WELCH_WINDOWS = ("hann", "boxcar")
+#: which nominal record each record's ``metric_paper`` is taken against [R, default 'paired']:
+#: the nominal on the same seed (common random numbers) or the independent nominal ensemble
+PAIRINGS = ("paired", "independent")
 
 
 def whole_steps(name: str, value: float, dt: float, *, minimum: int = 0) -> int:
@@ -45,6 +54,63 @@ def whole_steps(name: str, value: float, dt: float, *, minimum: int = 0) -> int:
     if k < minimum:
         raise ValueError(f"{name} = {value} s must be at least {minimum} step(s) of dt = {dt} s")
     return k
+
+
+def validate_pairing(pairing: str) -> str:
+    """``pairing`` if it is one of ``PAIRINGS``, else a ValueError naming the option."""
+    if pairing not in PAIRINGS:
+        raise ValueError(f"pairing must be one of {PAIRINGS}, got {pairing!r}")
+    return pairing
+
+
+@dataclass(frozen=True)
+class WelchOptions:
+    """[R] Settings of the streamed Welch spectra behind ``metric_paper`` (issue 13).
+
+    Attributes
+    ----------
+    segment : float
+        ``welch_segment``, s: segment length (default ``WELCH_SEGMENT`` = 10 s); at least
+        1 s, a whole and even number of steps (50% overlap), and short enough that the
+        record after t = 0 holds at least two segments (checked by :meth:`steps`).
+    window : {'hann', 'boxcar'}
+        scipy's periodic Hann window (default) or a rectangular one.
+
+    Segments overlap by half (scipy's ``noverlap = nperseg // 2``), each has its mean
+    removed (``detrend='constant'``), and only the record after t = 0 is used.
+    """
+
+    segment: float = WELCH_SEGMENT
+    window: str = "hann"
+
+    def __post_init__(self):
+        if self.window not in WELCH_WINDOWS:
+            raise ValueError(f"window must be one of {WELCH_WINDOWS}, got {self.window!r}")
+        v = self.segment
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"welch_segment must be a finite number of seconds >= 1, got {v!r}")
+        if v < 1.0:
+            raise ValueError(f"welch_segment = {v} s is shorter than 1 s; allowed: 1 s up to the record length")
+
+    def steps(self, dt: float, duration: float) -> tuple[int, int, int]:
+        """``(nperseg, noverlap, n_segments)`` for a record of ``duration`` s after t = 0 at
+        ``dt``; ValueError naming ``welch_segment`` when the segment is longer than the
+        record, not a whole (even) number of steps, or leaves fewer than two segments."""
+        if self.segment > duration + 1e-9:
+            raise ValueError(f"welch_segment = {self.segment} s is longer than the record ({duration} s after "
+                             f"t = 0); allowed: 1 s to {duration} s")
+        M = whole_steps("welch_segment", self.segment, dt, minimum=2)
+        if M % 2:
+            raise ValueError(f"welch_segment = {self.segment} s is {M} steps of dt = {dt} s; it must be an even "
+                             f"number of steps (50% overlap)")
+        n = whole_steps("duration", duration, dt)
+        nov = M // 2
+        nseg = (n - M) // (M - nov) + 1
+        if nseg < 2:
+            raise ValueError(f"welch_segment = {self.segment} s: a record of {duration} s after t = 0 holds only "
+                             f"{nseg} segment (50% overlap); the estimator needs at least 2: use welch_segment <= "
+                             f"{2 * duration / 3:.4g} s or a longer duration")
+        return M, nov, nseg
 
 
 @dataclass(frozen=True)

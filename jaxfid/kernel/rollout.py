@@ -49,6 +49,7 @@ nothing overflows, and the rest of the batch goes on.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -61,7 +62,7 @@ from ..model.inverse import Commands
 from ..model.visual_cue import clip_variance, noise_key
 
 __all__ = ["Reductions", "SharedInputs", "KernelStatic", "kernel_static", "shared_inputs", "rollout", "N_SEGMENTS",
-           "seed_keys", "step_block", "delay_groups", "dft_basis"]
+           "seed_keys", "step_block", "delay_groups", "dft_basis", "WelchSpec", "welch_spec", "welch_window"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 _DFT_SIG = tuple(OUT_SIGNALS.index(s) for s in ("phi_c", "hdot_c", "u_m_roll", "u_m_heave"))
@@ -104,6 +105,10 @@ class Reductions(NamedTuple):
     env: jnp.ndarray  # (B, N_SEGMENTS) max |signal| per segment
     alive: jnp.ndarray  # (B,) bool
     diverge_step: jnp.ndarray  # (B,) int32, -1 if never
+    # only with ``KernelStatic.welch`` (else None): the streamed Welch spectra (issue 13) on
+    # the bins k = 1 .. n_bins of the segment (omega_k = 2 pi k / T), per axis (roll, heave)
+    welch_cu: jnp.ndarray | None = None  # (B, 2, n_bins, 2): [Re, Im] of P_cu, c = phi_c / hdot_c, u = u_m
+    welch_cc: jnp.ndarray | None = None  # (B, 2, n_bins): P_cc
 
 
 class _Carry(NamedTuple):
@@ -115,6 +120,7 @@ class _Carry(NamedTuple):
     r: jnp.ndarray  # (n_hold, B) noise multipliers of the current hold
     k: jnp.ndarray  # step counter
     red: Reductions
+    wacc: jnp.ndarray | None = None  # with Welch: (pieces + slots, 2, n_rect, 4, B) rectangular piece DFTs
 
 
 class SharedInputs(NamedTuple):
@@ -353,6 +359,157 @@ def _rowsum(a):
     return _tree(jnp.add, a)
 
 
+# -- streamed Welch spectra (issue 13) --------------------------------------------------
+@dataclass(frozen=True)
+class WelchSpec:
+    """Segment-averaged cross and auto spectra streamed in the scan (issue 13; the
+    estimator of ``jaxfid.estimate.paper_metric``), the numbers of ``scipy.signal.csd`` /
+    ``welch`` with ``nperseg = segment``, ``noverlap``, ``window``, ``detrend='constant'``
+    and ``scaling='density'`` (one-sided) applied to the record from step ``start`` (t = 0)
+    on, ``steps`` long.
+
+    Attributes
+    ----------
+    segment : int
+        nperseg, steps (T = segment dt).
+    noverlap : int
+        overlap, steps (segment // 2: 50%).
+    window : {'hann', 'boxcar'}
+        scipy's periodic Hann window or a rectangular one.
+    n_bins : int
+        bins k = 1 .. n_bins kept (omega_k = 2 pi k / T; never k = 0): up to the first
+        bin at or above the metric band's top.
+    start : int
+        step of t = 0 (the run starts ``lead_in`` before it).
+    steps : int
+        steps of the record after t = 0 (trailing steps that fill no segment are dropped,
+        as scipy does).
+
+    How: the record is cut into pieces of ``gcd(segment, hop)`` steps (halves of a
+    segment at 50% overlap); each DFT block adds to each piece it touches the piece's
+    rectangular DFT at bins 1 .. n_bins + 1 (one matrix product per block); at the end a
+    segment's DFT is the phase-shifted sum of its pieces' and the Hann window is applied in
+    frequency, X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4 (the segment's mean, R(0), cancels
+    exactly against the window's own DFT: the mean removal costs nothing).
+    """
+
+    segment: int
+    noverlap: int
+    window: str
+    n_bins: int
+    start: int
+    steps: int
+
+    @property
+    def hop(self) -> int:
+        return self.segment - self.noverlap
+
+    @property
+    def piece(self) -> int:
+        return math.gcd(self.segment, self.hop)
+
+    @property
+    def n_segments(self) -> int:
+        return (self.steps - self.segment) // self.hop + 1
+
+    @property
+    def n_pieces(self) -> int:
+        return ((self.n_segments - 1) * self.hop + self.segment) // self.piece
+
+    @property
+    def n_rect(self) -> int:
+        """rectangular bins computed per piece: 1 .. n_bins (+1 for Hann)"""
+        return self.n_bins + (1 if self.window == "hann" else 0)
+
+    def omega(self, dt: float) -> np.ndarray:
+        """The bins' frequencies 2 pi k / T, rad/s."""
+        return 2 * np.pi * np.arange(1, self.n_bins + 1) / (self.segment * dt)
+
+
+def welch_window(window: str, M: int) -> np.ndarray:
+    """scipy's window of ``M`` points (periodic: ``scipy.signal.get_window``)."""
+    n = np.arange(M)
+    if window == "hann":
+        return 0.5 - 0.5 * np.cos(2 * np.pi * n / M)
+    if window == "boxcar":
+        return np.ones(M)
+    raise ValueError(f"window must be one of ('hann', 'boxcar'), got {window!r}")
+
+
+def welch_spec(segment: int, noverlap: int, window: str, *, start: int, steps: int, dt: float,
+               top: float) -> WelchSpec:
+    """A :class:`WelchSpec` whose bins reach ``top`` rad/s (the first bin at or above it)."""
+    if window not in ("hann", "boxcar"):
+        raise ValueError(f"window must be one of ('hann', 'boxcar'), got {window!r}")
+    if not (0 <= noverlap < segment <= steps):
+        raise ValueError(f"welch: need 0 <= noverlap ({noverlap}) < segment ({segment}) <= steps ({steps})")
+    n_bins = max(1, int(math.ceil(top * segment * dt / (2 * np.pi) - 1e-9)))
+    if n_bins + 1 >= segment // 2:
+        raise ValueError(f"welch: a segment of {segment} steps has no bin up to {top} rad/s below Nyquist")
+    sp = WelchSpec(int(segment), int(noverlap), str(window), n_bins, int(start), int(steps))
+    if sp.n_segments < 1:
+        raise ValueError("welch: the record holds no segment")
+    return sp
+
+
+def _welch_plan(sp: WelchSpec, dt: float, nblk: int, K: int):
+    """Per DFT block: the first piece it touches ``q0`` (nblk,), the step -> slot masks
+    (nblk, nq, K) and each slot's phase ``exp(-j w_k (block start - piece start) dt)`` as
+    [cos, sin] (nblk, nq, 2, n_rect); the block-local basis exp(-j w_k i dt) as [Re; Im]
+    rows (2 n_rect, K)."""
+    pc, M, nP = sp.piece, sp.segment, sp.n_pieces
+    g = np.arange(nblk * K).reshape(nblk, K)  # step of the run (0 = -lead_in)
+    rel = g - sp.start
+    q = np.where(rel >= 0, rel // pc, -1)
+    q = np.where(q < nP, q, -1)
+    used = q >= 0
+    q0 = np.array([q[b][used[b]].min() if used[b].any() else 0 for b in range(nblk)], np.int64)
+    slot = np.where(used, q - q0[:, None], -1)
+    nq = max(1, int(slot.max()) + 1)
+    mask = (slot[:, None, :] == np.arange(nq)[None, :, None]).astype(float)  # (nblk, nq, K)
+    k = np.arange(1, sp.n_rect + 1)
+    # phase of the block's first step relative to each slot's piece start, exact mod M
+    d = (np.arange(nblk)[:, None] * K - sp.start - (q0[:, None] + np.arange(nq)[None, :]) * pc)  # (nblk, nq)
+    ph = 2 * np.pi * ((d[..., None] * k) % M) / M  # (nblk, nq, n_rect)
+    rot = np.stack([np.cos(ph), np.sin(ph)], axis=2)  # exp(-j ph) = cos - j sin
+    ii = 2 * np.pi * ((np.arange(K)[None, :] * k[:, None]) % M) / M  # (n_rect, K)
+    E = np.concatenate([np.cos(ii), -np.sin(ii)], axis=0)  # (2 n_rect, K)
+    return q0.astype(np.int32), mask, rot, E, nq
+
+
+def _welch_finish(sp: WelchSpec, dt: float, acc):
+    """Piece DFTs ``acc`` (n_pieces, 2, n_rect, 4, B) -> (P_cu [Re, Im] (2, n_bins, 2, B),
+    P_cc (2, n_bins, B)) as scipy's one-sided density."""
+    M, pc, nb = sp.segment, sp.piece, sp.n_bins
+    nps, step = M // pc, sp.hop // pc
+    k = np.arange(1, sp.n_rect + 1)
+    segs = []
+    for s in range(sp.n_segments):
+        re = im = 0.0
+        for j in range(nps):
+            ph = 2 * np.pi * ((j * pc * k) % M) / M  # piece j starts j pc steps into the segment
+            c_, s_ = (jnp.asarray(a, acc.dtype)[:, None, None] for a in (np.cos(ph), np.sin(ph)))
+            a_re, a_im = acc[s * step + j, 0], acc[s * step + j, 1]  # (n_rect, 4, B)
+            re = re + c_ * a_re + s_ * a_im
+            im = im + c_ * a_im - s_ * a_re
+        segs.append((re, im))
+    re = jnp.stack([r for r, _ in segs])  # (nseg, n_rect, 4, B)
+    im = jnp.stack([i for _, i in segs])
+    if sp.window == "hann":  # X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4, R(0) cancelled by the mean removal
+        pad = lambda a: jnp.concatenate([jnp.zeros_like(a[:, :1]), a], axis=1)  # R(0) -> 0
+        hw = lambda a: 0.5 * a[:, :nb] - 0.25 * pad(a)[:, :nb] - 0.25 * a[:, 1:nb + 1]
+        re, im = hw(re), hw(im)
+    w = welch_window(sp.window, M)
+    scale = 2.0 * dt / float(np.sum(w * w))  # one-sided density: 2 / (fs sum w^2)
+    cr, ci, ur, ui = re[:, :, :2], im[:, :, :2], re[:, :, 2:], im[:, :, 2:]  # (nseg, nb, 2 axes, B)
+    ns = sp.n_segments
+    cu_re = scale * jnp.sum(cr * ur + ci * ui, axis=0) / ns  # conj(C) U
+    cu_im = scale * jnp.sum(cr * ui - ci * ur, axis=0) / ns
+    cc = scale * jnp.sum(cr * cr + ci * ci, axis=0) / ns
+    cu = jnp.stack([cu_re, cu_im], axis=-1)  # (nb, 2, B, 2)
+    return jnp.transpose(cu, (2, 1, 0, 3)), jnp.transpose(cc, (2, 1, 0))  # (B, 2, nb, 2), (B, 2, nb)
+
+
 @dataclass(frozen=True)
 class KernelStatic:
     """Everything the kernel's shape depends on (one compiled executable per value).
@@ -381,6 +538,9 @@ class KernelStatic:
         seeds per tile (None: all at once; :mod:`jaxfid.kernel.sharding`).
     mesh : jax.sharding.Mesh, optional
         a one-axis mesh over local devices; the seed axis is split over it.
+    welch : WelchSpec, optional
+        also stream the Welch spectra of c and u_m per axis (issue 13; ``Reductions``
+        fields ``welch_cu``, ``welch_cc``).  Without it the kernel's program is unchanged.
     """
 
     lay: Layout
@@ -394,6 +554,7 @@ class KernelStatic:
     groups: tuple | None = None
     tile: int | None = None
     mesh: object = None
+    welch: WelchSpec | None = None
 
 
 def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs):
@@ -421,6 +582,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     the results are returned seeds-major.
     """
     lay, omega, dt, bound, kappa, clip, records, block = st.lay, st.omega, st.dt, st.bound, st.kappa, st.clip, st.records, st.block
+    wsp = st.welch
     groups = st.groups or tuple((i, i + 1) for i in range(lay.n_wf + lay.n_rf))
     dtype = sys.M.dtype
     n, nwf, nrf, nh, N, no = lay.n, lay.n_wf, lay.n_rf, lay.n_hold, lay.period, lay.n_out
@@ -534,11 +696,11 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         return (x, hist, held, r), (S, stats, rec)
 
     def block_body(c, xs):
-        cb, sb, noise_b, pxs = xs
+        cb, sb, noise_b, pxs = xs[:4]
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
         cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb))
-        c = _Carry(*cp, c.k + K, c.red)
+        c = _Carry(*cp, c.k + K, c.red, c.wacc)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
@@ -566,7 +728,17 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
-        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red)
+        wacc = c.wacc
+        if wsp is not None:  # the block's rectangular DFT of each piece it touches: one product
+            q0b, mk, rot = xs[4]  # (), (nq, K), (nq, 2, n_rect)
+            A = (wE[None] * mk[:, None, :]).reshape(nq * 2 * nr, K)
+            Y = (A @ S.reshape(K, 4 * B)).reshape(nq, 2, nr, 4, B)
+            cr, sr = rot[:, 0, :, None, None], rot[:, 1, :, None, None]
+            G = jnp.stack([cr * Y[:, 0] + sr * Y[:, 1], cr * Y[:, 1] - sr * Y[:, 0]], axis=1)  # (nq, 2, nr, 4, B)
+            z0 = jnp.int32(0)
+            at = (q0b, z0, z0, z0, z0)
+            wacc = jax.lax.dynamic_update_slice(wacc, jax.lax.dynamic_slice(wacc, at, G.shape) + G, at)
+        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wacc)
         return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
@@ -576,10 +748,24 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     pos_p = jnp.asarray(L + N * np.arange(Gp), jnp.int32)  # buffer position of each period of a DFT block
     pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(e_al), blk(jj))
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
-    cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs))
+    scan_xs = (cs, sn, nb, pxs)
+    if wsp is not None:
+        if P * N < wsp.start + wsp.steps:
+            raise ValueError(f"rollout: welch record ({wsp.start} + {wsp.steps} steps) longer than the run ({P * N})")
+        q0, wmask, wrot, wE_np, nq = _welch_plan(wsp, dt, nblk, K)
+        nr = wsp.n_rect
+        wE = jnp.asarray(wE_np, dtype)
+        scan_xs = scan_xs + ((jnp.asarray(q0), jnp.asarray(wmask, dtype), jnp.asarray(wrot, dtype)),)
+        c0 = c0._replace(wacc=z(wsp.n_pieces + nq, 2, nr, 4, B))
+    cT, rec = jax.lax.scan(block_body, c0, scan_xs)
     red = cT.red
+    wcu = wcc = None
+    if wsp is not None:  # diverged seeds: zero, as the DFTs
+        wcu, wcc = _welch_finish(wsp, dt, cT.wacc[:wsp.n_pieces])
+        wcu, wcc = (jnp.where(red.alive[:, None, None, None], wcu, 0.0),
+                    jnp.where(red.alive[:, None, None], wcc, 0.0))
     red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,
-                     red.peak, red.env.T, red.alive, red.diverge_step)
+                     red.peak, red.env.T, red.alive, red.diverge_step, wcu, wcc)
     outs = None
     if records:
         o, h = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B)
@@ -652,10 +838,10 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
-                  records: bool = False, tile: int | None = None, mesh=None) -> KernelStatic:
+                  records: bool = False, tile: int | None = None, mesh=None, welch: WelchSpec | None = None) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh)
+                        mesh=mesh, welch=welch)

@@ -23,22 +23,48 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import METRIC_OMEGA, SimConfig
+from ..config import BAND, METRIC_OMEGA, SimConfig, WelchOptions, whole_steps
 from ..discrete import OUT_SIGNALS, Problem, prepare, same_layout_fields
-from ..kernel.rollout import N_SEGMENTS, Reductions, kernel_static, rollout, seed_keys, shared_inputs
+from ..kernel.rollout import N_SEGMENTS, Reductions, WelchSpec, kernel_static, rollout, seed_keys, shared_inputs, welch_spec
 from ..kernel.sharding import default_tile, put_seeds, seed_mesh, to_host
 from ..model.inverse import Commands
 from ..runtime import compile_seconds, ensure_configured, require_x64
 
 __all__ = ["Chunk", "execute", "simulate", "RolloutResult", "seed_layout", "SEED_ALIGN", "memory_estimate",
            "auto_chunk", "memory_note", "dft_store_dtype", "CHUNK_BUDGET_BYTES", "DFT_STORE_BUDGET_BYTES",
-           "REDUCTION_FIELDS"]
+           "REDUCTION_FIELDS", "WELCH_FIELDS", "welch_options", "kernel_welch"]
 
 #: seeds per device and per tile are padded to a multiple of this (the seed axis is the
 #: vector axis inside the rollout: 63 seeds ran 11% slower than 64, benchmarks/README.md)
 SEED_ALIGN = 8
 #: what a finished chunk holds, per configuration and seed (``dft`` as [Re, Im] pairs)
 REDUCTION_FIELDS = Reductions._fields
+#: the fields that exist only in runs with the Welch spectra on (``execute(welch=)``)
+WELCH_FIELDS = ("welch_cu", "welch_cc")
+
+
+def welch_options(welch) -> WelchOptions | None:
+    """``welch=`` of :func:`execute` / :func:`simulate` as :class:`jaxfid.config.WelchOptions`:
+    None (off), True (the defaults: 10 s, Hann), a segment length in seconds, or options."""
+    if welch is None or welch is False:
+        return None
+    if welch is True:
+        return WelchOptions()
+    if isinstance(welch, WelchOptions):
+        return welch
+    if isinstance(welch, (int, float)):
+        return WelchOptions(segment=float(welch))
+    raise ValueError(f"welch must be None, True, a segment length in seconds or WelchOptions, got {welch!r}")
+
+
+def kernel_welch(opts: WelchOptions | None, cfg: SimConfig, band=BAND) -> WelchSpec | None:
+    """The kernel's :class:`jaxfid.kernel.rollout.WelchSpec` of ``opts`` for runs of
+    ``cfg`` (its dt, lead-in and duration): bins up to the band's top."""
+    if opts is None:
+        return None
+    M, nov, _ = opts.steps(cfg.dt, cfg.duration)
+    return welch_spec(M, nov, opts.window, start=whole_steps("lead_in", cfg.lead_in, cfg.dt),
+                      steps=whole_steps("duration", cfg.duration, cfg.dt), dt=cfg.dt, top=float(band[1]))
 
 
 def seed_layout(n_seeds: int, n_dev: int = 1, tile: int | None = -1):
@@ -76,7 +102,7 @@ def _check_dtype(dtype: str):
 
 def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=METRIC_OMEGA,
             load: Callable | None = None, save: Callable | None = None, done: Callable | None = None,
-            commands: Commands | None = None, devices: int | None = None) -> dict:
+            commands: Commands | None = None, devices: int | None = None, welch=None) -> dict:
     """Run ``chunks`` (:class:`Chunk`) through the kernel.
 
     Parameters
@@ -92,11 +118,15 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=METR
         Replace the configurations' nominal commands (every chunk).
     devices : int, optional
         Use the first ``devices`` local devices (default: all).
+    welch : None, True, float or WelchOptions, optional
+        Also stream the Welch spectra of c and u_m (issue 13, :func:`welch_options`): the
+        arrays then hold ``WELCH_FIELDS`` too (absent without it).
 
     Returns timing: ``build_s``, ``run_s``, ``compile_s``, ``chunks_cached``, ``devices``.
     """
     ensure_configured()
     _check_dtype(dtype)
+    wopts = welch_options(welch)
     dt_ = jnp.float32 if dtype == "float32" else jnp.float64
     mesh = seed_mesh(devices)
     ndev = 1 if mesh is None else mesh.size
@@ -122,7 +152,7 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=METR
     def finish(ch, nc, prob, red, outs):
         nonlocal t_run
         t1 = _time.perf_counter()
-        arrays = {f: to_host(getattr(red, f))[:, :nc] for f in REDUCTION_FIELDS}
+        arrays = {f: to_host(getattr(red, f))[:, :nc] for f in REDUCTION_FIELDS if getattr(red, f) is not None}
         if records:
             arrays["outs"] = to_host(outs)[:, :, :nc]
         t_run += _time.perf_counter() - t1
@@ -154,7 +184,7 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=METR
         keys = put_seeds(np.stack([np.asarray(seed_keys(s, prob.layout.hold_channels)) for s in uniq]), mesh)
         c0 = configs[0]
         st = kernel_static(prob.layout, prob.system, omega=omega, dt=c0.dt, bound=c0.bound, clip=c0.clip,
-                           records=records, tile=tile, mesh=mesh)
+                           records=records, tile=tile, mesh=mesh, welch=kernel_welch(wopts, c0))
         t1 = _time.perf_counter()
         red, outs = rollout(st, sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32))  # dispatched
         t_run += _time.perf_counter() - t1
@@ -186,6 +216,11 @@ class RolloutResult(NamedTuple):
     models: list
     commands: Commands
     timing: dict
+    # with ``welch=`` only (issue 13): the streamed Welch spectra per axis (roll, heave)
+    welch_cu: np.ndarray | None = None  # (n_cfg, B, 2, n_bins) complex P_cu (c = phi_c / hdot_c, u = u_m)
+    welch_cc: np.ndarray | None = None  # (n_cfg, B, 2, n_bins) P_cc
+    welch_omega: np.ndarray | None = None  # (n_bins,) rad/s, 2 pi k / T, k = 1 ..
+    welch: WelchOptions | None = None
 
 
 def dft_view(d: np.ndarray) -> np.ndarray:
@@ -197,7 +232,7 @@ def dft_view(d: np.ndarray) -> np.ndarray:
 
 def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
              chunk: int | None = None, omega=METRIC_OMEGA, progress=None, commands: Commands | None = None,
-             dft_store: str | None = None, devices: int | None = None) -> RolloutResult:
+             dft_store: str | None = None, devices: int | None = None, welch=None) -> RolloutResult:
     """Simulate configurations of one layout (same model switches, dt, duration, ts, cues,
     clip, bound) for ``seeds``, in memory.
 
@@ -211,6 +246,10 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     is done ('complex128' or 'complex64'; default :func:`dft_store_dtype`: complex128 for
     float64 runs unless they would exceed ``DFT_STORE_BUDGET_BYTES``, complex64 for float32
     runs).  The rollout itself always accumulates them in ``dtype``.
+
+    ``welch``: also stream the Welch spectra behind ``metric_paper`` (issue 13; None, True
+    for the defaults, a segment length in seconds or :class:`jaxfid.config.WelchOptions`):
+    they come back as ``welch_cu``, ``welch_cc`` on ``welch_omega``.
     """
     configs = list(configs)
     c0 = configs[0]
@@ -228,6 +267,8 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     seeds = np.stack(seed_sets)  # (n_cfg, B)
     ensure_configured()
     _check_dtype(dtype)
+    wopts = welch_options(welch)
+    wsp = kernel_welch(wopts, c0)  # validated before anything runs
     n_cfg, n_seeds = seeds.shape
     chunk = chunk or auto_chunk(n_cfg, n_seeds, c0.steps, records=records, dtype=dtype, n_omega=len(omega))
     if chunk < 1:
@@ -236,7 +277,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     store = dft_store_dtype(n_cfg, n_seeds, dtype=dtype, n_omega=len(omega), dft_store=dft_store)
     shape = (n_cfg, n_seeds, 2, len(omega))
     C, U = np.empty(shape, store), np.empty(shape, store)
-    rest = {f: [] for f in REDUCTION_FIELDS if f != "dft"}
+    rest = {f: [] for f in REDUCTION_FIELDS if f != "dft" and (wopts is not None or f not in WELCH_FIELDS)}
     outs, models = [], []
     i0s = list(range(0, n_seeds, chunk))
     chunks = [Chunk(tuple(configs), seeds[:, i0:i0 + chunk]) for i0 in i0s]
@@ -257,7 +298,8 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         if progress:
             progress(i1, n_seeds)
 
-    timing = execute(chunks, dtype=dtype, records=records, omega=omega, done=done, commands=commands, devices=devices)
+    timing = execute(chunks, dtype=dtype, records=records, omega=omega, done=done, commands=commands, devices=devices,
+                     welch=wopts)
     cat = {f: np.concatenate(v, axis=1) for f, v in rest.items()}
     cmds = commands if commands is not None else prepare_commands(c0)
     steps = cmds.time.size
@@ -269,9 +311,13 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
             rec[s] = np.moveaxis(o[..., i], 1, 2)  # (cfg, B, steps)
         rec["held"] = np.moveaxis(o[..., len(OUT_SIGNALS):], 1, 2)  # (cfg, B, steps, n_hold)
     timing.update(chunk=int(chunk), dft_store=str(store))
+    wcu = wcc = wom = None
+    if wopts is not None:
+        wcu = dft_view(cat["welch_cu"])  # [Re, Im] -> complex (cfg, B, 2, n_bins)
+        wcc, wom = cat["welch_cc"], wsp.omega(c0.dt)
     return RolloutResult(
         configs, seeds, np.asarray(omega), C, U, np.sqrt(cat["sse"] / steps), cat["maxerr"], cat["peak"], cat["env"],
-        cat["alive"], cat["diverge_step"], rec, models, cmds, timing)
+        cat["alive"], cat["diverge_step"], rec, models, cmds, timing, wcu, wcc, wom, wopts)
 
 
 def prepare_commands(cfg: SimConfig) -> Commands:
