@@ -51,8 +51,10 @@ def fidelity_metric(H_sim: np.ndarray, H_nom: np.ndarray, omega: np.ndarray, ban
     return axis_metric(H_sim, H_nom, omega, band).mean(axis=-1)
 
 
-def bootstrap_ci(x: np.ndarray, *, level: float = 0.95, n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of ``x`` (deterministic: fixed ``seed``)."""
+def bootstrap_ci(x: np.ndarray, *, level: float = 0.95, n_boot: int = 2000, seed: int = 0,
+                 statistic=np.mean) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``statistic`` (default the mean; any reduction taking
+    ``axis=``, e.g. ``np.median``) of ``x`` (deterministic: fixed ``seed``)."""
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
     if x.size == 0:
@@ -60,7 +62,8 @@ def bootstrap_ci(x: np.ndarray, *, level: float = 0.95, n_boot: int = 2000, seed
     if x.size == 1:
         return (float(x[0]), float(x[0]))
     rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    idx = rng.integers(0, x.size, size=(n_boot, x.size))
+    means = x[idx].mean(axis=1) if statistic is np.mean else statistic(x[idx], axis=1)
     a = (1 - level) / 2
     return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
 
