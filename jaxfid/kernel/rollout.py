@@ -120,7 +120,7 @@ class _Carry(NamedTuple):
     r: jnp.ndarray  # (n_hold, B) noise multipliers of the current hold
     k: jnp.ndarray  # step counter
     red: Reductions
-    wacc: jnp.ndarray | None = None  # with Welch: (pieces + slots, 2, n_rect, 4, B) rectangular piece DFTs
+    wz: tuple | None = None  # with Welch: running DFT (2, n_rect, 4, B), its values at the boundaries (nb + 1, ...)
 
 
 class SharedInputs(NamedTuple):
@@ -385,12 +385,13 @@ class WelchSpec:
         steps of the record after t = 0 (trailing steps that fill no segment are dropped,
         as scipy does).
 
-    How: the record is cut into pieces of ``gcd(segment, hop)`` steps (halves of a
-    segment at 50% overlap); each DFT block adds to each piece it touches the piece's
-    rectangular DFT at bins 1 .. n_bins + 1 (one matrix product per block); at the end a
-    segment's DFT is the phase-shifted sum of its pieces' and the Hann window is applied in
-    frequency, X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4 (the segment's mean, R(0), cancels
-    exactly against the window's own DFT: the mean removal costs nothing).
+    How: a running DFT Z(n) of the whole run at the bins k = 1 .. n_bins + 1 (phase from
+    t = 0) is advanced once per DFT block (one matrix product over its sub-blocks) and
+    sampled at every step where a segment starts or ends (a short masked product for the
+    sub-block holding it); a segment's rectangular DFT is then the phase-shifted difference
+    of Z at its ends, and the Hann window is applied in frequency, X(k) = R(k)/2 -
+    R(k-1)/4 - R(k+1)/4 (the segment's mean, R(0), cancels exactly against the window's
+    own DFT: the mean removal costs nothing).
     """
 
     segment: int
@@ -405,20 +406,17 @@ class WelchSpec:
         return self.segment - self.noverlap
 
     @property
-    def piece(self) -> int:
-        return math.gcd(self.segment, self.hop)
-
-    @property
     def n_segments(self) -> int:
         return (self.steps - self.segment) // self.hop + 1
 
-    @property
-    def n_pieces(self) -> int:
-        return ((self.n_segments - 1) * self.hop + self.segment) // self.piece
+    def boundaries(self) -> tuple:
+        """The steps (of the run) where a segment starts or ends, sorted."""
+        a = [self.start + s * self.hop for s in range(self.n_segments)]
+        return tuple(sorted(set(a) | {x + self.segment for x in a}))
 
     @property
     def n_rect(self) -> int:
-        """rectangular bins computed per piece: 1 .. n_bins (+1 for Hann)"""
+        """rectangular bins streamed: 1 .. n_bins (+1 for Hann)"""
         return self.n_bins + (1 if self.window == "hann" else 0)
 
     def omega(self, dt: float) -> np.ndarray:
@@ -452,52 +450,70 @@ def welch_spec(segment: int, noverlap: int, window: str, *, start: int, steps: i
     return sp
 
 
-def _welch_plan(sp: WelchSpec, dt: float, nblk: int, K: int):
-    """Per DFT block: the first piece it touches ``q0`` (nblk,), the step -> slot masks
-    (nblk, nq, K) and each slot's phase ``exp(-j w_k (block start - piece start) dt)`` as
-    [cos, sin] (nblk, nq, 2, n_rect); the block-local basis exp(-j w_k i dt) as [Re; Im]
-    rows (2 n_rect, K)."""
-    pc, M, nP = sp.piece, sp.segment, sp.n_pieces
-    g = np.arange(nblk * K).reshape(nblk, K)  # step of the run (0 = -lead_in)
-    rel = g - sp.start
-    q = np.where(rel >= 0, rel // pc, -1)
-    q = np.where(q < nP, q, -1)
-    used = q >= 0
-    q0 = np.array([q[b][used[b]].min() if used[b].any() else 0 for b in range(nblk)], np.int64)
-    slot = np.where(used, q - q0[:, None], -1)
-    nq = max(1, int(slot.max()) + 1)
-    mask = (slot[:, None, :] == np.arange(nq)[None, :, None]).astype(float)  # (nblk, nq, K)
+def _welch_plan(sp: WelchSpec, nblk: int, K: int):
+    """The static plan of the streamed Welch DFTs over ``nblk`` DFT blocks of ``K`` steps.
+
+    A block is cut into sub-blocks of ``u`` steps (the largest divisor of K up to 128).
+    Returns the sub-block basis ``E`` (2 n_rect, u) = [Re; Im] exp(-j w_k m dt), and per
+    block: ``rot`` (nblk, n_sub, 2, n_rect) = [cos, sin] of w_k (sub-block start - t0) dt
+    (exact mod T), and for each of the ``nbd`` boundaries it may hold (padding entries point
+    at a spare slot): the boundary's slot ``bq``, its sub-block ``bi``, the steps of that
+    sub-block before it ``bm`` (nbd, u) and the sub-blocks before it ``blt`` (nbd, n_sub).
+    ``last``: the slot of a boundary at the very end of the last block (or -1)."""
+    M = sp.segment
+    u = max(d for d in range(1, min(K, 128) + 1) if K % d == 0)
+    nsb = K // u
     k = np.arange(1, sp.n_rect + 1)
-    # phase of the block's first step relative to each slot's piece start, exact mod M
-    d = (np.arange(nblk)[:, None] * K - sp.start - (q0[:, None] + np.arange(nq)[None, :]) * pc)  # (nblk, nq)
-    ph = 2 * np.pi * ((d[..., None] * k) % M) / M  # (nblk, nq, n_rect)
-    rot = np.stack([np.cos(ph), np.sin(ph)], axis=2)  # exp(-j ph) = cos - j sin
-    ii = 2 * np.pi * ((np.arange(K)[None, :] * k[:, None]) % M) / M  # (n_rect, K)
-    E = np.concatenate([np.cos(ii), -np.sin(ii)], axis=0)  # (2 n_rect, K)
-    return q0.astype(np.int32), mask, rot, E, nq
+    bnd = sp.boundaries()
+    g0 = (np.arange(nblk)[:, None] * K + np.arange(nsb)[None, :] * u - sp.start)  # (nblk, nsb) sub-block starts - t0
+    ph = 2 * np.pi * ((g0[..., None] * k) % M) / M
+    rot = np.stack([np.cos(ph), np.sin(ph)], axis=2)
+    m = np.arange(u)
+    ii = 2 * np.pi * ((m[None, :] * k[:, None]) % M) / M
+    E = np.concatenate([np.cos(ii), -np.sin(ii)], axis=0)
+    per = [[] for _ in range(nblk)]
+    last = -1
+    for q, nq in enumerate(bnd):
+        b = nq // K
+        if b >= nblk:
+            last = q
+            continue
+        per[b].append((q, (nq - b * K) // u, (nq - b * K) % u))
+    nbd = max(1, max(len(x) for x in per))
+    bq = np.full((nblk, nbd), len(bnd), np.int32)  # the spare slot
+    bi = np.zeros((nblk, nbd), np.int32)
+    bm = np.zeros((nblk, nbd, u))
+    blt = np.zeros((nblk, nbd, nsb))
+    for b, x in enumerate(per):
+        for j, (q, i, o) in enumerate(x):
+            bq[b, j], bi[b, j] = q, i
+            bm[b, j] = m < o
+            blt[b, j] = np.arange(nsb) < i
+    return dict(u=u, nsb=nsb, nbd=nbd, E=E, rot=rot, bq=bq, bi=bi, bm=bm, blt=blt, last=last)
 
 
-def _welch_finish(sp: WelchSpec, dt: float, acc):
-    """Piece DFTs ``acc`` (n_pieces, 2, n_rect, 4, B) -> (P_cu [Re, Im] (2, n_bins, 2, B),
-    P_cc (2, n_bins, B)) as scipy's one-sided density."""
-    M, pc, nb = sp.segment, sp.piece, sp.n_bins
-    nps, step = M // pc, sp.hop // pc
+def _welch_finish(sp: WelchSpec, dt: float, Zb):
+    """Running DFTs at the segment boundaries ``Zb`` (n_boundaries, 2, n_rect, 4, B) ->
+    (P_cu [Re, Im] (B, 2, n_bins, 2), P_cc (B, 2, n_bins)) as scipy's one-sided density.
+
+    Z(n) = sum over steps m < n of x_m exp(-j w_k (m - t0) dt); a segment from step a to b
+    has the rectangular DFT R(k) = exp(j w_k (a - t0) dt) (Z(b) - Z(a))."""
+    M, nb = sp.segment, sp.n_bins
     k = np.arange(1, sp.n_rect + 1)
-    segs = []
+    where = {n: q for q, n in enumerate(sp.boundaries())}
+    re, im = [], []
     for s in range(sp.n_segments):
-        re = im = 0.0
-        for j in range(nps):
-            ph = 2 * np.pi * ((j * pc * k) % M) / M  # piece j starts j pc steps into the segment
-            c_, s_ = (jnp.asarray(a, acc.dtype)[:, None, None] for a in (np.cos(ph), np.sin(ph)))
-            a_re, a_im = acc[s * step + j, 0], acc[s * step + j, 1]  # (n_rect, 4, B)
-            re = re + c_ * a_re + s_ * a_im
-            im = im + c_ * a_im - s_ * a_re
-        segs.append((re, im))
-    re = jnp.stack([r for r, _ in segs])  # (nseg, n_rect, 4, B)
-    im = jnp.stack([i for _, i in segs])
+        a = sp.start + s * sp.hop
+        qa, qb = where[a], where[a + M]
+        ph = 2 * np.pi * (((a - sp.start) * k) % M) / M
+        c_, s_ = (jnp.asarray(v, Zb.dtype)[:, None, None] for v in (np.cos(ph), np.sin(ph)))
+        d_re, d_im = Zb[qb, 0] - Zb[qa, 0], Zb[qb, 1] - Zb[qa, 1]  # (n_rect, 4, B)
+        re.append(c_ * d_re - s_ * d_im)  # exp(+j ph) (d_re + j d_im)
+        im.append(c_ * d_im + s_ * d_re)
+    re, im = jnp.stack(re), jnp.stack(im)  # (nseg, n_rect, 4, B)
     if sp.window == "hann":  # X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4, R(0) cancelled by the mean removal
-        pad = lambda a: jnp.concatenate([jnp.zeros_like(a[:, :1]), a], axis=1)  # R(0) -> 0
-        hw = lambda a: 0.5 * a[:, :nb] - 0.25 * pad(a)[:, :nb] - 0.25 * a[:, 1:nb + 1]
+        pad = lambda v: jnp.concatenate([jnp.zeros_like(v[:, :1]), v], axis=1)  # R(0) -> 0
+        hw = lambda v: 0.5 * v[:, :nb] - 0.25 * pad(v)[:, :nb] - 0.25 * v[:, 1:nb + 1]
         re, im = hw(re), hw(im)
     w = welch_window(sp.window, M)
     scale = 2.0 * dt / float(np.sum(w * w))  # one-sided density: 2 / (fs sum w^2)
@@ -507,7 +523,7 @@ def _welch_finish(sp: WelchSpec, dt: float, acc):
     cu_im = scale * jnp.sum(cr * ui - ci * ur, axis=0) / ns
     cc = scale * jnp.sum(cr * cr + ci * ci, axis=0) / ns
     cu = jnp.stack([cu_re, cu_im], axis=-1)  # (nb, 2, B, 2)
-    return jnp.transpose(cu, (2, 1, 0, 3)), jnp.transpose(cc, (2, 1, 0))  # (B, 2, nb, 2), (B, 2, nb)
+    return jnp.transpose(cu, (2, 1, 0, 3)), jnp.transpose(cc, (2, 1, 0))
 
 
 @dataclass(frozen=True)
@@ -700,7 +716,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
         cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb))
-        c = _Carry(*cp, c.k + K, c.red, c.wacc)
+        c = _Carry(*cp, c.k + K, c.red, c.wz)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
@@ -728,17 +744,25 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
-        wacc = c.wacc
-        if wsp is not None:  # the block's rectangular DFT of each piece it touches: one product
-            q0b, mk, rot = xs[4]  # (), (nq, K), (nq, 2, n_rect)
-            A = (wE[None] * mk[:, None, :]).reshape(nq * 2 * nr, K)
-            Y = (A @ S.reshape(K, 4 * B)).reshape(nq, 2, nr, 4, B)
-            cr, sr = rot[:, 0, :, None, None], rot[:, 1, :, None, None]
-            G = jnp.stack([cr * Y[:, 0] + sr * Y[:, 1], cr * Y[:, 1] - sr * Y[:, 0]], axis=1)  # (nq, 2, nr, 4, B)
-            z0 = jnp.int32(0)
-            at = (q0b, z0, z0, z0, z0)
-            wacc = jax.lax.dynamic_update_slice(wacc, jax.lax.dynamic_slice(wacc, at, G.shape) + G, at)
-        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wacc)
+        wz = c.wz
+        if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced
+            rot, bq, bi, bm, blt = xs[4]  # (nsb, 2, nr), (nbd,), (nbd,), (nbd, u), (nbd, nsb)
+            Zr, Zb = wz
+            S3 = S.reshape(wp["nsb"], wp["u"], 4 * B)
+            Y = jnp.matmul(wE[None], S3).reshape(wp["nsb"], 2, nr, 4 * B)  # each sub-block's local DFT
+            cr, sr = rot[:, 0, :, None], rot[:, 1, :, None]
+            Yr = jnp.stack([cr * Y[:, 0] + sr * Y[:, 1], cr * Y[:, 1] - sr * Y[:, 0]], axis=1)  # phase from t0
+            before = (blt @ Yr.reshape(wp["nsb"], -1)).reshape((-1,) + Zr.shape)  # (nbd, 2, nr, 4, B)
+            for j in range(wp["nbd"]):
+                i = bi[j]
+                P_ = ((wE * bm[j][None]) @ jax.lax.dynamic_index_in_dim(S3, i, 0, keepdims=False)).reshape(2, nr, 4 * B)
+                ri = jax.lax.dynamic_index_in_dim(rot, i, 0, keepdims=False)
+                c_, s_ = ri[0][:, None], ri[1][:, None]
+                part = jnp.stack([c_ * P_[0] + s_ * P_[1], c_ * P_[1] - s_ * P_[0]]).reshape(Zr.shape)
+                Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + before[j] + part, bq[j], 0)
+            Zr = Zr + jnp.sum(Yr, axis=0).reshape(Zr.shape)
+            wz = (Zr, Zb)
+        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wz)
         return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
@@ -752,16 +776,20 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     if wsp is not None:
         if P * N < wsp.start + wsp.steps:
             raise ValueError(f"rollout: welch record ({wsp.start} + {wsp.steps} steps) longer than the run ({P * N})")
-        q0, wmask, wrot, wE_np, nq = _welch_plan(wsp, dt, nblk, K)
+        wp = _welch_plan(wsp, nblk, K)
         nr = wsp.n_rect
-        wE = jnp.asarray(wE_np, dtype)
-        scan_xs = scan_xs + ((jnp.asarray(q0), jnp.asarray(wmask, dtype), jnp.asarray(wrot, dtype)),)
-        c0 = c0._replace(wacc=z(wsp.n_pieces + nq, 2, nr, 4, B))
+        wE = jnp.asarray(wp["E"], dtype)
+        scan_xs = scan_xs + ((jnp.asarray(wp["rot"], dtype), jnp.asarray(wp["bq"]), jnp.asarray(wp["bi"]),
+                              jnp.asarray(wp["bm"], dtype), jnp.asarray(wp["blt"], dtype)),)
+        c0 = c0._replace(wz=(z(2, nr, 4, B), z(len(wsp.boundaries()) + 1, 2, nr, 4, B)))
     cT, rec = jax.lax.scan(block_body, c0, scan_xs)
     red = cT.red
     wcu = wcc = None
     if wsp is not None:  # diverged seeds: zero, as the DFTs
-        wcu, wcc = _welch_finish(wsp, dt, cT.wacc[:wsp.n_pieces])
+        Zr, Zb = cT.wz
+        if wp["last"] >= 0:  # a boundary at the very end of the run
+            Zb = Zb.at[wp["last"]].set(Zr)
+        wcu, wcc = _welch_finish(wsp, dt, Zb)
         wcu, wcc = (jnp.where(red.alive[:, None, None, None], wcu, 0.0),
                     jnp.where(red.alive[:, None, None], wcc, 0.0))
     red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,
