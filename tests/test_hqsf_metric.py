@@ -11,7 +11,7 @@ from jaxfid.discrete import config_pilot
 from jaxfid.estimate.hqsf import analytic_hqsf, ensemble_hqsf, per_record_hqsf
 from jaxfid.model.loop import build_network
 from jaxfid.estimate.metric import axis_metric, bootstrap_ci, fidelity_metric
-from jaxfid.kernel.rollout import simulate
+from jaxfid.studies.engine import simulate
 
 
 @pytest.fixture(scope="module")
