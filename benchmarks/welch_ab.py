@@ -6,7 +6,9 @@
 Both executables are compiled first; then the runs alternate off, on, off, on, ... (so that
 a change in the machine's load hits both alike) and each side's median is reported as
 trajectory-steps per second (seeds x steps / run time, compile excluded), with every run's
-time.  The last line of output is one JSON object.
+time; on a shared machine also the slowdown of the fastest runs, the median ratio of the
+back-to-back pairs and the slowdown in process CPU time (the work done, less sensitive to
+other processes than wall time).  The last line of output is one JSON object.
 """
 
 from __future__ import annotations
@@ -70,23 +72,33 @@ def main():
         compile_s[name] = time.perf_counter() - t0
         statics[name] = st
     runs = {"off": [], "on": []}
+    cpu = {"off": [], "on": []}
     for _ in range(a.repeats):
         for name in ("off", "on"):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             jax.block_until_ready(rollout(statics[name], sys_, keys, inp, sets))
             runs[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
     work = n_pad * cfg.steps
     med = {k: float(np.median(v)) for k, v in runs.items()}
+    cmed = {k: float(np.median(v)) for k, v in cpu.items()}
     res = {
         "config": a.config, "seeds": n_pad, "steps": cfg.steps, "duration_s": a.duration, "dtype": a.dtype,
         "devices": ndev, "tile": tile, "welch": {"segment_s": a.segment, "window": a.window, "n_bins": wsp.n_bins,
                                                   "n_segments": wsp.n_segments},
         "traj_steps_per_s_off": work / med["off"], "traj_steps_per_s_on": work / med["on"],
-        "slowdown": med["on"] / med["off"] - 1.0, "run_s": runs, "first_call_s": compile_s,
+        "slowdown": med["on"] / med["off"] - 1.0,
+        "slowdown_min": min(runs["on"]) / min(runs["off"]) - 1.0,
+        "slowdown_paired_median": float(np.median(np.array(runs["on"]) / np.array(runs["off"]))) - 1.0,
+        "cpu_slowdown": cmed["on"] / cmed["off"] - 1.0,
+        "traj_steps_per_cpu_s_off": work / cmed["off"], "traj_steps_per_cpu_s_on": work / cmed["on"],
+        "run_s": runs, "cpu_s": cpu, "first_call_s": compile_s,
         "load_average": os.getloadavg(), "cpus": os.cpu_count(), "backend": jax.default_backend(),
     }
     print(f"traj_steps_per_s off {res['traj_steps_per_s_off']:.4g}  on {res['traj_steps_per_s_on']:.4g}  "
-          f"slowdown {100 * res['slowdown']:+.1f}%  (median of {a.repeats}, {n_pad} seeds x {cfg.steps} steps, "
+          f"slowdown {100 * res['slowdown']:+.1f}% (of the fastest runs {100 * res['slowdown_min']:+.1f}%, "
+          f"median of the back-to-back pairs {100 * res['slowdown_paired_median']:+.1f}%, in process CPU time "
+          f"{100 * res['cpu_slowdown']:+.1f}%)  (median of {a.repeats}, {n_pad} seeds x {cfg.steps} steps, "
           f"load average {res['load_average'][0]:.1f} on {res['cpus']} cores)")
     if a.out:
         with open(a.out, "w") as f:

@@ -386,9 +386,9 @@ class WelchSpec:
         as scipy does).
 
     How: a running DFT Z(n) of the whole run at the bins k = 1 .. n_bins + 1 (phase from
-    t = 0) is advanced once per DFT block (one matrix product over its sub-blocks) and
-    sampled at every step where a segment starts or ends (a short masked product for the
-    sub-block holding it); a segment's rectangular DFT is then the phase-shifted difference
+    t = 0) is advanced once per DFT block and sampled at every step where a segment starts
+    or ends, both in one matrix product per block (the block's rows, then the same rows
+    masked to the steps before each boundary it holds); a segment's rectangular DFT is then the phase-shifted difference
     of Z at its ends, and the Hann window is applied in frequency, X(k) = R(k)/2 -
     R(k-1)/4 - R(k+1)/4 (the segment's mean, R(0), cancels exactly against the window's
     own DFT: the mean removal costs nothing).
@@ -453,43 +453,33 @@ def welch_spec(segment: int, noverlap: int, window: str, *, start: int, steps: i
 def _welch_plan(sp: WelchSpec, nblk: int, K: int):
     """The static plan of the streamed Welch DFTs over ``nblk`` DFT blocks of ``K`` steps.
 
-    A block is cut into sub-blocks of ``u`` steps (the largest divisor of K up to 128).
-    Returns the sub-block basis ``E`` (2 n_rect, u) = [Re; Im] exp(-j w_k m dt), and per
-    block: ``rot`` (nblk, n_sub, 2, n_rect) = [cos, sin] of w_k (sub-block start - t0) dt
-    (exact mod T), and for each of the ``nbd`` boundaries it may hold (padding entries point
-    at a spare slot): the boundary's slot ``bq``, its sub-block ``bi``, the steps of that
-    sub-block before it ``bm`` (nbd, u) and the sub-blocks before it ``blt`` (nbd, n_sub).
-    ``last``: the slot of a boundary at the very end of the last block (or -1)."""
+    Per block: the basis ``E`` (nblk, 2 n_rect, K) = [Re; Im] exp(-j w_k (n - t0) dt) of its
+    steps n (phase from t = 0, exact mod T), and for each of the ``nbd`` segment boundaries
+    it may hold: the boundary's slot ``bq`` (nblk, nbd) (padding entries point at a spare
+    slot) and the block's steps before it ``bm`` (nblk, nbd, K).  ``last``: the slot of a
+    boundary at the very end of the last block (or -1)."""
     M = sp.segment
-    u = max(d for d in range(1, min(K, 128) + 1) if K % d == 0)
-    nsb = K // u
     k = np.arange(1, sp.n_rect + 1)
     bnd = sp.boundaries()
-    g0 = (np.arange(nblk)[:, None] * K + np.arange(nsb)[None, :] * u - sp.start)  # (nblk, nsb) sub-block starts - t0
-    ph = 2 * np.pi * ((g0[..., None] * k) % M) / M
-    rot = np.stack([np.cos(ph), np.sin(ph)], axis=2)
-    m = np.arange(u)
-    ii = 2 * np.pi * ((m[None, :] * k[:, None]) % M) / M
-    E = np.concatenate([np.cos(ii), -np.sin(ii)], axis=0)
+    n = np.arange(nblk)[:, None] * K + np.arange(K)[None, :] - sp.start  # (nblk, K)
+    ph = 2 * np.pi * ((n[:, None, :] * k[None, :, None]) % M) / M  # (nblk, n_rect, K)
+    E = np.concatenate([np.cos(ph), -np.sin(ph)], axis=1)
     per = [[] for _ in range(nblk)]
     last = -1
     for q, nq in enumerate(bnd):
         b = nq // K
         if b >= nblk:
             last = q
-            continue
-        per[b].append((q, (nq - b * K) // u, (nq - b * K) % u))
+        else:
+            per[b].append((q, nq - b * K))
     nbd = max(1, max(len(x) for x in per))
     bq = np.full((nblk, nbd), len(bnd), np.int32)  # the spare slot
-    bi = np.zeros((nblk, nbd), np.int32)
-    bm = np.zeros((nblk, nbd, u))
-    blt = np.zeros((nblk, nbd, nsb))
+    bm = np.zeros((nblk, nbd, K))
     for b, x in enumerate(per):
-        for j, (q, i, o) in enumerate(x):
-            bq[b, j], bi[b, j] = q, i
-            bm[b, j] = m < o
-            blt[b, j] = np.arange(nsb) < i
-    return dict(u=u, nsb=nsb, nbd=nbd, E=E, rot=rot, bq=bq, bi=bi, bm=bm, blt=blt, last=last)
+        for j, (q, p) in enumerate(x):
+            bq[b, j] = q
+            bm[b, j] = np.arange(K) < p
+    return dict(nbd=nbd, E=E, bq=bq, bm=bm, last=last)
 
 
 def _welch_finish(sp: WelchSpec, dt: float, Zb):
@@ -745,23 +735,14 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
         wz = c.wz
-        if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced
-            rot, bq, bi, bm, blt = xs[4]  # (nsb, 2, nr), (nbd,), (nbd,), (nbd, u), (nbd, nsb)
+        if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced (one product)
+            Eb, bq, bm = xs[4]  # (2 nr, K), (nbd,), (nbd, K)
             Zr, Zb = wz
-            S3 = S.reshape(wp["nsb"], wp["u"], 4 * B)
-            Y = jnp.matmul(wE[None], S3).reshape(wp["nsb"], 2, nr, 4 * B)  # each sub-block's local DFT
-            cr, sr = rot[:, 0, :, None], rot[:, 1, :, None]
-            Yr = jnp.stack([cr * Y[:, 0] + sr * Y[:, 1], cr * Y[:, 1] - sr * Y[:, 0]], axis=1)  # phase from t0
-            before = (blt @ Yr.reshape(wp["nsb"], -1)).reshape((-1,) + Zr.shape)  # (nbd, 2, nr, 4, B)
+            A = jnp.concatenate([Eb] + [Eb * bm[j][None] for j in range(wp["nbd"])], axis=0)
+            Y = (A @ S.reshape(K, 4 * B)).reshape((1 + wp["nbd"],) + Zr.shape)
             for j in range(wp["nbd"]):
-                i = bi[j]
-                P_ = ((wE * bm[j][None]) @ jax.lax.dynamic_index_in_dim(S3, i, 0, keepdims=False)).reshape(2, nr, 4 * B)
-                ri = jax.lax.dynamic_index_in_dim(rot, i, 0, keepdims=False)
-                c_, s_ = ri[0][:, None], ri[1][:, None]
-                part = jnp.stack([c_ * P_[0] + s_ * P_[1], c_ * P_[1] - s_ * P_[0]]).reshape(Zr.shape)
-                Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + before[j] + part, bq[j], 0)
-            Zr = Zr + jnp.sum(Yr, axis=0).reshape(Zr.shape)
-            wz = (Zr, Zb)
+                Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + Y[1 + j], bq[j], 0)
+            wz = (Zr + Y[0], Zb)
         c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wz)
         return c, rec
 
@@ -778,9 +759,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
             raise ValueError(f"rollout: welch record ({wsp.start} + {wsp.steps} steps) longer than the run ({P * N})")
         wp = _welch_plan(wsp, nblk, K)
         nr = wsp.n_rect
-        wE = jnp.asarray(wp["E"], dtype)
-        scan_xs = scan_xs + ((jnp.asarray(wp["rot"], dtype), jnp.asarray(wp["bq"]), jnp.asarray(wp["bi"]),
-                              jnp.asarray(wp["bm"], dtype), jnp.asarray(wp["blt"], dtype)),)
+        scan_xs = scan_xs + ((jnp.asarray(wp["E"], dtype), jnp.asarray(wp["bq"]), jnp.asarray(wp["bm"], dtype)),)
         c0 = c0._replace(wz=(z(2, nr, 4, B), z(len(wsp.boundaries()) + 1, 2, nr, 4, B)))
     cT, rec = jax.lax.scan(block_body, c0, scan_xs)
     red = cT.red
