@@ -64,21 +64,26 @@ def test_streamed_welch_equals_scipy_short_segments_and_tiles(seg, win, monkeypa
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
-def test_existing_reductions_bit_identical_with_welch_on_and_off(pair_run):
+@pytest.mark.parametrize("tile", [None, 4])
+def test_existing_reductions_bit_identical_with_welch_on_and_off(pair_run, tile, monkeypatch):
     """Every existing reduction (DFTs, errors, peaks, envelope, alive, divergence step) is
-    bit-identical with the Welch spectra on and off, and without them the chunk arrays hold
-    no Welch field."""
+    bit-identical with the Welch spectra on (two settings) and off, all seeds at once and in
+    tiles of 4 seeds; without them the chunk arrays hold no Welch field."""
+    if tile:
+        monkeypatch.setattr(sharding, "CPU_TILE", tile)
     cfgs, _ = pair_run
     got = {}
-    for w in (None, WelchOptions(7.5)):
+    for w in (None, WelchOptions(7.5), WelchOptions(2.0, "boxcar")):
         out = []
-        execute([Chunk(tuple(cfgs), np.stack([np.arange(5)] * 2))], welch=w, done=lambda ch, a, p: out.append(a))
-        got[w is None] = out[0]
-    off, on = got[True], got[False]
-    assert not any(f in off for f in WELCH_FIELDS) and all(f in on for f in WELCH_FIELDS)
-    for f in REDUCTION_FIELDS:
-        if f not in WELCH_FIELDS:
-            assert off[f].dtype == on[f].dtype and np.array_equal(off[f], on[f]), f
+        execute([Chunk(tuple(cfgs), np.stack([np.arange(8)] * 2))], welch=w, done=lambda ch, a, p: out.append(a))
+        got[w] = out[0]
+    off = got.pop(None)
+    assert not any(f in off for f in WELCH_FIELDS)
+    for on in got.values():
+        assert all(f in on for f in WELCH_FIELDS)
+        for f in REDUCTION_FIELDS:
+            if f not in WELCH_FIELDS:
+                assert off[f].dtype == on[f].dtype and np.array_equal(off[f], on[f]), f
 
 
 def test_diverged_seeds_have_zero_spectra_and_are_excluded(pair_run):

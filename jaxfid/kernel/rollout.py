@@ -479,7 +479,7 @@ def _welch_plan(sp: WelchSpec, nblk: int, K: int):
         for j, (q, p) in enumerate(x):
             bq[b, j] = q
             bm[b, j] = np.arange(K) < p
-    return dict(nbd=nbd, E=E, bq=bq, bm=bm, last=last)
+    return dict(nbd=nbd, E=E, bq=bq, bm=bm, last=last, count=np.array([len(x) for x in per], np.int32))
 
 
 def _welch_finish(sp: WelchSpec, dt: float, Zb):
@@ -726,7 +726,18 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         dstep = jnp.where(newly, (k0 + (first + 1) * N).astype(jnp.int32), red.diverge_step)
         # the factored DFT: S (Gp, nsub, Lb, 4, B) weighted signals -> the block's DFT at the nodes, then on the grid:
         # two plain matrix products, (2 r, K) @ (K, 4 B) and (nf, r) @ (r, 4 B) per part
-        y = (W1T @ S.reshape(K, 4 * B)).reshape(2, rk, 4 * B)
+        if wsp is None:
+            y = (W1T @ S.reshape(K, 4 * B)).reshape(2, rk, 4 * B)
+        else:  # the Welch rows in the same product (S is read once); the masked ones only for the boundaries held
+            Eb, bq, bm, nbq = xs[4]  # (2 nr, K), (nbd,), (nbd, K), ()
+            S2 = S.reshape(K, 4 * B)
+
+            def with_rows(m):
+                yw = jnp.concatenate([W1T, Eb] + [Eb * bm[j][None] for j in range(m)], axis=0) @ S2
+                return jnp.concatenate([yw, jnp.zeros((2 * nr * (wp["nbd"] - m), 4 * B), yw.dtype)], axis=0)
+
+            yw = jax.lax.switch(nbq, [functools.partial(with_rows, m) for m in range(wp["nbd"] + 1)])
+            y = yw[:2 * rk].reshape(2, rk, 4 * B)
         zz = jnp.stack([W2T @ y[0], W2T @ y[1]]).reshape(2, nf, 4, B)  # [Re, Im] by (frequency, signal, seed)
         zre, zim = zz[0], zz[1]
         dft = jnp.stack([red.dft[0] + zre * cb + zim * sb, red.dft[1] + zim * cb - zre * sb])
@@ -736,10 +747,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
         wz = c.wz
         if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced (one product)
-            Eb, bq, bm = xs[4]  # (2 nr, K), (nbd,), (nbd, K)
             Zr, Zb = wz
-            A = jnp.concatenate([Eb] + [Eb * bm[j][None] for j in range(wp["nbd"])], axis=0)
-            Y = (A @ S.reshape(K, 4 * B)).reshape((1 + wp["nbd"],) + Zr.shape)
+            Y = yw[2 * rk:].reshape((1 + wp["nbd"],) + Zr.shape)
             for j in range(wp["nbd"]):
                 Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + Y[1 + j], bq[j], 0)
             wz = (Zr + Y[0], Zb)
@@ -759,7 +768,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
             raise ValueError(f"rollout: welch record ({wsp.start} + {wsp.steps} steps) longer than the run ({P * N})")
         wp = _welch_plan(wsp, nblk, K)
         nr = wsp.n_rect
-        scan_xs = scan_xs + ((jnp.asarray(wp["E"], dtype), jnp.asarray(wp["bq"]), jnp.asarray(wp["bm"], dtype)),)
+        scan_xs = scan_xs + ((jnp.asarray(wp["E"], dtype), jnp.asarray(wp["bq"]), jnp.asarray(wp["bm"], dtype),
+                              jnp.asarray(wp["count"])),)
         c0 = c0._replace(wz=(z(2, nr, 4, B), z(len(wsp.boundaries()) + 1, 2, nr, 4, B)))
     cT, rec = jax.lax.scan(block_body, c0, scan_xs)
     red = cT.red
