@@ -51,13 +51,14 @@ def test_streamed_welch_equals_scipy(pair_run):
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
-@pytest.mark.parametrize("seg,win", [(5.0, "boxcar"), (2.0, "hann")])
-def test_streamed_welch_equals_scipy_short_segments_and_tiles(seg, win, monkeypatch):
-    """As above for a rectangular window and for segments whose hop (2.5 s, 1 s) is shorter
-    than a DFT block (several pieces per block), run in tiles of 4 seeds (several tiles):
-    scipy.signal.csd / welch of the records, 1e-9 relative."""
+@pytest.mark.parametrize("seg,win,dur", [(5.0, "boxcar", 16.0), (2.0, "hann", 16.0), (8.4, "hann", 29.4)])
+def test_streamed_welch_equals_scipy_short_segments_and_tiles(seg, win, dur, monkeypatch):
+    """As above for a rectangular window, for segments whose hop (2.5 s, 1 s) is shorter
+    than a DFT block (several boundaries in a block), and for a last segment that ends on the
+    run's very last step (29.4 s = exactly 10 DFT blocks), run in tiles of 4 seeds (several
+    tiles): scipy.signal.csd / welch of the records, 1e-9 relative."""
     monkeypatch.setattr(sharding, "CPU_TILE", 4)
-    cfg = table3_config("3", duration=16.0)
+    cfg = table3_config("3", duration=dur)
     r = simulate([cfg], np.arange(8), records=True, welch=WelchOptions(seg, win))
     cu, cc = _scipy_spectra(r, cfg, seg, win)
     for got, ref in ((r.welch_cu, cu), (r.welch_cc, cc)):
