@@ -34,8 +34,9 @@ Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchma
 * **reductions inside the scan** (nothing grows with the number of steps): the
   single-frequency DFTs of c and u_m per axis on the metric grid (SPEC 8), factored
   (:func:`dft_basis`) and applied once per DFT block of about 600 steps; tracking-error
-  moments, peak state, an envelope per segment, the divergence flag and step.  Full
-  records are opt-in;
+  moments, peak state, an envelope per segment, the divergence flag and step; opt-in
+  (:class:`WelchSpec`, issue 13), the Welch cross and auto spectra of c and u_m per axis
+  behind ``metric_paper``, in the same product as the DFTs.  Full records are opt-in;
 * **cores and devices**: seeds run in tiles of ``tile`` (64 on a CPU) whose working set
   stays in cache for the whole run, one (configuration, tile) after another; the seed
   axis is sharded over every device with ``jax.shard_map`` (:mod:`jaxfid.runtime`).
@@ -387,11 +388,13 @@ class WelchSpec:
 
     How: a running DFT Z(n) of the whole run at the bins k = 1 .. n_bins + 1 (phase from
     t = 0) is advanced once per DFT block and sampled at every step where a segment starts
-    or ends, both in one matrix product per block (the block's rows, then the same rows
-    masked to the steps before each boundary it holds); a segment's rectangular DFT is then the phase-shifted difference
-    of Z at its ends, and the Hann window is applied in frequency, X(k) = R(k)/2 -
-    R(k-1)/4 - R(k+1)/4 (the segment's mean, R(0), cancels exactly against the window's
-    own DFT: the mean removal costs nothing).
+    or ends, in the DFT block's own matrix product (the block's rows, and in a block that
+    holds boundaries the same rows masked to the steps before each); a segment's
+    rectangular DFT is then the phase-shifted difference of Z at its ends, and the Hann
+    window is applied in frequency, X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4 (the segment's
+    mean, R(0), cancels exactly against the window's own DFT: the mean removal costs
+    nothing).  The per-block basis is a constant of nblk x 2 (n_bins + 1) x K values (3.4 MB
+    for 60 s at 10 s segments, float64).
     """
 
     segment: int
