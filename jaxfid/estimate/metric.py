@@ -126,8 +126,9 @@ def fidelity_metric(H_sim: np.ndarray, H_nom: np.ndarray, omega: np.ndarray, ban
 
 
 def bootstrap_ci(x: np.ndarray, *, level: float = 0.95, n_boot: int = 2000, seed: int = 0,
-                 min_seeds: int = MIN_SEEDS_FOR_INTERVAL) -> tuple:
-    """Percentile bootstrap interval of the mean of ``x`` (deterministic: fixed ``seed``).
+                 min_seeds: int = MIN_SEEDS_FOR_INTERVAL, statistic=np.mean) -> tuple:
+    """Percentile bootstrap interval of ``statistic`` (default the mean; any reduction taking
+    ``axis=``, e.g. ``np.median``) of ``x`` (deterministic: fixed ``seed``).
 
     ``(None, None)`` when ``x`` has fewer than ``min_seeds`` finite values
     (``MIN_SEEDS_FOR_INTERVAL`` [R]: no "95% CI" from two draws)."""
@@ -138,7 +139,8 @@ def bootstrap_ci(x: np.ndarray, *, level: float = 0.95, n_boot: int = 2000, seed
     if x.size == 1:
         return (float(x[0]), float(x[0]))
     rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    idx = rng.integers(0, x.size, size=(n_boot, x.size))
+    means = x[idx].mean(axis=1) if statistic is np.mean else statistic(x[idx], axis=1)
     a = (1 - level) / 2
     return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
 

@@ -34,8 +34,9 @@ Shape of the computation (dynamax style, SPEC 11, PERF.md; measured in ``benchma
 * **reductions inside the scan** (nothing grows with the number of steps): the
   single-frequency DFTs of c and u_m per axis on the metric grid (SPEC 8), factored
   (:func:`dft_basis`) and applied once per DFT block of about 600 steps; tracking-error
-  moments, peak state, an envelope per segment, the divergence flag and step.  Full
-  records are opt-in;
+  moments, peak state, an envelope per segment, the divergence flag and step; opt-in
+  (:class:`WelchSpec`, issue 13), the Welch cross and auto spectra of c and u_m per axis
+  behind ``metric_paper``, in the same product as the DFTs.  Full records are opt-in;
 * **cores and devices**: seeds run in tiles of ``tile`` (64 on a CPU) whose working set
   stays in cache for the whole run, one (configuration, tile) after another; the seed
   axis is sharded over every device with ``jax.shard_map`` (:mod:`jaxfid.runtime`).
@@ -49,6 +50,7 @@ nothing overflows, and the rest of the batch goes on.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -61,7 +63,7 @@ from ..model.inverse import Commands
 from ..model.visual_cue import clip_variance, noise_key
 
 __all__ = ["Reductions", "SharedInputs", "KernelStatic", "kernel_static", "shared_inputs", "rollout", "N_SEGMENTS",
-           "seed_keys", "step_block", "delay_groups", "dft_basis"]
+           "seed_keys", "step_block", "delay_groups", "dft_basis", "WelchSpec", "welch_spec", "welch_window"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 _DFT_SIG = tuple(OUT_SIGNALS.index(s) for s in ("phi_c", "hdot_c", "u_m_roll", "u_m_heave"))
@@ -104,6 +106,10 @@ class Reductions(NamedTuple):
     env: jnp.ndarray  # (B, N_SEGMENTS) max |signal| per segment
     alive: jnp.ndarray  # (B,) bool
     diverge_step: jnp.ndarray  # (B,) int32, -1 if never
+    # only with ``KernelStatic.welch`` (else None): the streamed Welch spectra (issue 13) on
+    # the bins k = 1 .. n_bins of the segment (omega_k = 2 pi k / T), per axis (roll, heave)
+    welch_cu: jnp.ndarray | None = None  # (B, 2, n_bins, 2): [Re, Im] of P_cu, c = phi_c / hdot_c, u = u_m
+    welch_cc: jnp.ndarray | None = None  # (B, 2, n_bins): P_cc
 
 
 class _Carry(NamedTuple):
@@ -115,6 +121,7 @@ class _Carry(NamedTuple):
     r: jnp.ndarray  # (n_hold, B) noise multipliers of the current hold
     k: jnp.ndarray  # step counter
     red: Reductions
+    wz: tuple | None = None  # with Welch: running DFT (2, n_rect, 4, B), its values at the boundaries (nb + 1, ...)
 
 
 class SharedInputs(NamedTuple):
@@ -353,6 +360,165 @@ def _rowsum(a):
     return _tree(jnp.add, a)
 
 
+# -- streamed Welch spectra (issue 13) --------------------------------------------------
+@dataclass(frozen=True)
+class WelchSpec:
+    """Segment-averaged cross and auto spectra streamed in the scan (issue 13; the
+    estimator of ``jaxfid.estimate.paper_metric``), the numbers of ``scipy.signal.csd`` /
+    ``welch`` with ``nperseg = segment``, ``noverlap``, ``window``, ``detrend='constant'``
+    and ``scaling='density'`` (one-sided) applied to the record from step ``start`` (t = 0)
+    on, ``steps`` long.
+
+    Attributes
+    ----------
+    segment : int
+        nperseg, steps (T = segment dt).
+    noverlap : int
+        overlap, steps (segment // 2: 50%).
+    window : {'hann', 'boxcar'}
+        scipy's periodic Hann window or a rectangular one.
+    n_bins : int
+        bins k = 1 .. n_bins kept (omega_k = 2 pi k / T; never k = 0): up to the first
+        bin at or above the metric band's top.
+    start : int
+        step of t = 0 (the run starts ``lead_in`` before it).
+    steps : int
+        steps of the record after t = 0 (trailing steps that fill no segment are dropped,
+        as scipy does).
+
+    How: a running DFT Z(n) of the whole run at the bins k = 1 .. n_bins + 1 (phase from
+    t = 0) is advanced once per DFT block and sampled at every step where a segment starts
+    or ends, in the DFT block's own matrix product (the block's rows, and in a block that
+    holds boundaries the same rows masked to the steps before each); a segment's
+    rectangular DFT is then the phase-shifted difference of Z at its ends, and the Hann
+    window is applied in frequency, X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4 (the segment's
+    mean, R(0), cancels exactly against the window's own DFT: the mean removal costs
+    nothing).  The per-block basis is a constant of nblk x 2 (n_bins + 1) x K values (3.4 MB
+    for 60 s at 10 s segments, float64).
+    """
+
+    segment: int
+    noverlap: int
+    window: str
+    n_bins: int
+    start: int
+    steps: int
+
+    @property
+    def hop(self) -> int:
+        return self.segment - self.noverlap
+
+    @property
+    def n_segments(self) -> int:
+        return (self.steps - self.segment) // self.hop + 1
+
+    def boundaries(self) -> tuple:
+        """The steps (of the run) where a segment starts or ends, sorted."""
+        a = [self.start + s * self.hop for s in range(self.n_segments)]
+        return tuple(sorted(set(a) | {x + self.segment for x in a}))
+
+    @property
+    def n_rect(self) -> int:
+        """rectangular bins streamed: 1 .. n_bins (+1 for Hann)"""
+        return self.n_bins + (1 if self.window == "hann" else 0)
+
+    def omega(self, dt: float) -> np.ndarray:
+        """The bins' frequencies 2 pi k / T, rad/s."""
+        return 2 * np.pi * np.arange(1, self.n_bins + 1) / (self.segment * dt)
+
+
+def welch_window(window: str, M: int) -> np.ndarray:
+    """scipy's window of ``M`` points (periodic: ``scipy.signal.get_window``)."""
+    n = np.arange(M)
+    if window == "hann":
+        return 0.5 - 0.5 * np.cos(2 * np.pi * n / M)
+    if window == "boxcar":
+        return np.ones(M)
+    raise ValueError(f"window must be one of ('hann', 'boxcar'), got {window!r}")
+
+
+def welch_spec(segment: int, noverlap: int, window: str, *, start: int, steps: int, dt: float,
+               top: float) -> WelchSpec:
+    """A :class:`WelchSpec` whose bins reach ``top`` rad/s (the first bin at or above it)."""
+    if window not in ("hann", "boxcar"):
+        raise ValueError(f"window must be one of ('hann', 'boxcar'), got {window!r}")
+    if not (0 <= noverlap < segment <= steps):
+        raise ValueError(f"welch: need 0 <= noverlap ({noverlap}) < segment ({segment}) <= steps ({steps})")
+    n_bins = max(1, int(math.ceil(top * segment * dt / (2 * np.pi) - 1e-9)))
+    if n_bins + 1 >= segment // 2:
+        raise ValueError(f"welch: a segment of {segment} steps has no bin up to {top} rad/s below Nyquist")
+    sp = WelchSpec(int(segment), int(noverlap), str(window), n_bins, int(start), int(steps))
+    if sp.n_segments < 1:
+        raise ValueError("welch: the record holds no segment")
+    return sp
+
+
+def _welch_plan(sp: WelchSpec, nblk: int, K: int):
+    """The static plan of the streamed Welch DFTs over ``nblk`` DFT blocks of ``K`` steps.
+
+    Per block: the basis ``E`` (nblk, 2 n_rect, K) = [Re; Im] exp(-j w_k (n - t0) dt) of its
+    steps n (phase from t = 0, exact mod T), and for each of the ``nbd`` segment boundaries
+    it may hold: the boundary's slot ``bq`` (nblk, nbd) (padding entries point at a spare
+    slot) and the block's steps before it ``bm`` (nblk, nbd, K).  ``last``: the slot of a
+    boundary at the very end of the last block (or -1)."""
+    M = sp.segment
+    k = np.arange(1, sp.n_rect + 1)
+    bnd = sp.boundaries()
+    n = np.arange(nblk)[:, None] * K + np.arange(K)[None, :] - sp.start  # (nblk, K)
+    ph = 2 * np.pi * ((n[:, None, :] * k[None, :, None]) % M) / M  # (nblk, n_rect, K)
+    E = np.concatenate([np.cos(ph), -np.sin(ph)], axis=1)
+    per = [[] for _ in range(nblk)]
+    last = -1
+    for q, nq in enumerate(bnd):
+        b = nq // K
+        if b >= nblk:
+            last = q
+        else:
+            per[b].append((q, nq - b * K))
+    nbd = max(1, max(len(x) for x in per))
+    bq = np.full((nblk, nbd), len(bnd), np.int32)  # the spare slot
+    bm = np.zeros((nblk, nbd, K))
+    for b, x in enumerate(per):
+        for j, (q, p) in enumerate(x):
+            bq[b, j] = q
+            bm[b, j] = np.arange(K) < p
+    return dict(nbd=nbd, E=E, bq=bq, bm=bm, last=last, count=np.array([len(x) for x in per], np.int32))
+
+
+def _welch_finish(sp: WelchSpec, dt: float, Zb):
+    """Running DFTs at the segment boundaries ``Zb`` (n_boundaries, 2, n_rect, 4, B) ->
+    (P_cu [Re, Im] (B, 2, n_bins, 2), P_cc (B, 2, n_bins)) as scipy's one-sided density.
+
+    Z(n) = sum over steps m < n of x_m exp(-j w_k (m - t0) dt); a segment from step a to b
+    has the rectangular DFT R(k) = exp(j w_k (a - t0) dt) (Z(b) - Z(a))."""
+    M, nb = sp.segment, sp.n_bins
+    k = np.arange(1, sp.n_rect + 1)
+    where = {n: q for q, n in enumerate(sp.boundaries())}
+    re, im = [], []
+    for s in range(sp.n_segments):
+        a = sp.start + s * sp.hop
+        qa, qb = where[a], where[a + M]
+        ph = 2 * np.pi * (((a - sp.start) * k) % M) / M
+        c_, s_ = (jnp.asarray(v, Zb.dtype)[:, None, None] for v in (np.cos(ph), np.sin(ph)))
+        d_re, d_im = Zb[qb, 0] - Zb[qa, 0], Zb[qb, 1] - Zb[qa, 1]  # (n_rect, 4, B)
+        re.append(c_ * d_re - s_ * d_im)  # exp(+j ph) (d_re + j d_im)
+        im.append(c_ * d_im + s_ * d_re)
+    re, im = jnp.stack(re), jnp.stack(im)  # (nseg, n_rect, 4, B)
+    if sp.window == "hann":  # X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4, R(0) cancelled by the mean removal
+        pad = lambda v: jnp.concatenate([jnp.zeros_like(v[:, :1]), v], axis=1)  # R(0) -> 0
+        hw = lambda v: 0.5 * v[:, :nb] - 0.25 * pad(v)[:, :nb] - 0.25 * v[:, 1:nb + 1]
+        re, im = hw(re), hw(im)
+    w = welch_window(sp.window, M)
+    scale = 2.0 * dt / float(np.sum(w * w))  # one-sided density: 2 / (fs sum w^2)
+    cr, ci, ur, ui = re[:, :, :2], im[:, :, :2], re[:, :, 2:], im[:, :, 2:]  # (nseg, nb, 2 axes, B)
+    ns = sp.n_segments
+    cu_re = scale * jnp.sum(cr * ur + ci * ui, axis=0) / ns  # conj(C) U
+    cu_im = scale * jnp.sum(cr * ui - ci * ur, axis=0) / ns
+    cc = scale * jnp.sum(cr * cr + ci * ci, axis=0) / ns
+    cu = jnp.stack([cu_re, cu_im], axis=-1)  # (nb, 2, B, 2)
+    return jnp.transpose(cu, (2, 1, 0, 3)), jnp.transpose(cc, (2, 1, 0))
+
+
 @dataclass(frozen=True)
 class KernelStatic:
     """Everything the kernel's shape depends on (one compiled executable per value).
@@ -385,6 +551,9 @@ class KernelStatic:
         seeds per tile (None: all at once; :mod:`jaxfid.kernel.sharding`).
     mesh : jax.sharding.Mesh, optional
         a one-axis mesh over local devices; the seed axis is split over it.
+    welch : WelchSpec, optional
+        also stream the Welch spectra of c and u_m per axis (issue 13; ``Reductions``
+        fields ``welch_cu``, ``welch_cc``).  Without it the kernel's program is unchanged.
     """
 
     lay: Layout
@@ -399,6 +568,7 @@ class KernelStatic:
     tile: int | None = None
     mesh: object = None
     cue_records: bool = False
+    welch: WelchSpec | None = None
 
 
 def _cue_record_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -438,6 +608,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     the results are returned seeds-major.
     """
     lay, omega, dt, bound, kappa, clip, records, block = st.lay, st.omega, st.dt, st.bound, st.kappa, st.clip, st.records, st.block
+    wsp = st.welch
     groups = st.groups or tuple((i, i + 1) for i in range(lay.n_wf + lay.n_rf))
     dtype = sys.M.dtype
     n, nwf, nrf, nh, N, no = lay.n, lay.n_wf, lay.n_rf, lay.n_hold, lay.period, lay.n_out
@@ -560,11 +731,11 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         return (x, hist, held, r), (S, stats, rec)
 
     def block_body(c, xs):
-        cb, sb, noise_b, pxs, ec_b = xs
+        cb, sb, noise_b, pxs, ec_b = xs[:5]
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), pxs[-1], clip)  # (Gp, n_hold, B)
         k0 = c.k
         cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb, ec_b))
-        c = _Carry(*cp, c.k + K, c.red)
+        c = _Carry(*cp, c.k + K, c.red, c.wz)
         j = pxs[-1]
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
@@ -584,7 +755,18 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         dstep = jnp.where(newly, (k0 + (first + 1) * N).astype(jnp.int32), red.diverge_step)
         # the factored DFT: S (Gp, nsub, Lb, 4, B) weighted signals -> the block's DFT at the nodes, then on the grid:
         # two plain matrix products, (2 r, K) @ (K, 4 B) and (nf, r) @ (r, 4 B) per part
-        y = (W1T @ S.reshape(K, 4 * B)).reshape(2, rk, 4 * B)
+        if wsp is None:
+            y = (W1T @ S.reshape(K, 4 * B)).reshape(2, rk, 4 * B)
+        else:  # the Welch rows in the same product (S is read once); the masked ones only for the boundaries held
+            Eb, bq, bm, nbq = xs[5]  # (2 nr, K), (nbd,), (nbd, K), ()
+            S2 = S.reshape(K, 4 * B)
+
+            def with_rows(m):
+                yw = jnp.concatenate([W1T, Eb] + [Eb * bm[j][None] for j in range(m)], axis=0) @ S2
+                return jnp.concatenate([yw, jnp.zeros((2 * nr * (wp["nbd"] - m), 4 * B), yw.dtype)], axis=0)
+
+            yw = jax.lax.switch(nbq, [functools.partial(with_rows, m) for m in range(wp["nbd"] + 1)])
+            y = yw[:2 * rk].reshape(2, rk, 4 * B)
         zz = jnp.stack([W2T @ y[0], W2T @ y[1]]).reshape(2, nf, 4, B)  # [Re, Im] by (frequency, signal, seed)
         zre, zim = zz[0], zz[1]
         dft = jnp.stack([red.dft[0] + zre * cb + zim * sb, red.dft[1] + zim * cb - zre * sb])
@@ -592,7 +774,14 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
-        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red)
+        wz = c.wz
+        if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced (one product)
+            Zr, Zb = wz
+            Y = yw[2 * rk:].reshape((1 + wp["nbd"],) + Zr.shape)
+            for j in range(wp["nbd"]):
+                Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + Y[1 + j], bq[j], 0)
+            wz = (Zr + Y[0], Zb)
+        c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wz)
         return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
@@ -602,10 +791,27 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     pos_p = jnp.asarray(L + N * np.arange(Gp), jnp.int32)  # buffer position of each period of a DFT block
     pxs = (blk(e_blk), tuple(blk(a) for a in e_hold), blk(mask), blk(e_al), blk(jj))
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
-    cT, rec = jax.lax.scan(block_body, c0, (cs, sn, nb, pxs, blk(e_cue) if cue else None))
+    scan_xs = (cs, sn, nb, pxs, blk(e_cue) if cue else None)
+    if wsp is not None:
+        if P * N < wsp.start + wsp.steps:
+            raise ValueError(f"rollout: welch record ({wsp.start} + {wsp.steps} steps) longer than the run ({P * N})")
+        wp = _welch_plan(wsp, nblk, K)
+        nr = wsp.n_rect
+        scan_xs = scan_xs + ((jnp.asarray(wp["E"], dtype), jnp.asarray(wp["bq"]), jnp.asarray(wp["bm"], dtype),
+                              jnp.asarray(wp["count"])),)
+        c0 = c0._replace(wz=(z(2, nr, 4, B), z(len(wsp.boundaries()) + 1, 2, nr, 4, B)))
+    cT, rec = jax.lax.scan(block_body, c0, scan_xs)
     red = cT.red
+    wcu = wcc = None
+    if wsp is not None:  # diverged seeds: zero, as the DFTs
+        Zr, Zb = cT.wz
+        if wp["last"] >= 0:  # a boundary at the very end of the run
+            Zb = Zb.at[wp["last"]].set(Zr)
+        wcu, wcc = _welch_finish(wsp, dt, Zb)
+        wcu, wcc = (jnp.where(red.alive[:, None, None, None], wcu, 0.0),
+                    jnp.where(red.alive[:, None, None], wcc, 0.0))
     red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,
-                     red.peak, red.env.T, red.alive, red.diverge_step)
+                     red.peak, red.env.T, red.alive, red.diverge_step, wcu, wcc)
     outs = None
     if records:
         o, h, cr = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B), (nblk, Gp, nsub, Lb, 2 n_hold, B)
@@ -681,7 +887,8 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
-                  records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False) -> KernelStatic:
+                  records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False,
+                  welch: WelchSpec | None = None) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
     if cue_records and not records:
@@ -691,4 +898,4 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh, cue_records=bool(cue_records))
+                        mesh=mesh, cue_records=bool(cue_records), welch=welch)
