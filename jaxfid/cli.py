@@ -168,7 +168,8 @@ def cmd_reproduce(args) -> int:
     from .studies.store import check_out_dir
 
     out = check_out_dir(args.out)
-    study = table3_study(args.seeds, dtype=args.dtype, chunk=args.chunk, duration=args.duration)
+    study = table3_study(args.seeds, dtype=args.dtype, chunk=args.chunk, duration=args.duration,
+                         welch_segment=args.welch_segment, window=args.window, pairing=args.pairing)
     print(f"jaxfid reproduce: Table 3, {args.seeds} seeds per configuration, {args.dtype}; writing to {out}", flush=True)
     print(memory_note(len(set(study.configs)) + 1, args.seeds, study.base.steps, dtype=args.dtype, chunk=study.seeds_per_chunk),
           flush=True)
@@ -470,6 +471,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None,
                    help="run length, s, for every configuration (default: SimConfig's, 60 s after the lead-in)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 12-20")
+    p.add_argument("--welch-segment", type=float, default=None, metavar="S",
+                   help="metric_paper: Welch segment, s [R] (None: 10 s, the maneuver's length)")
+    p.add_argument("--window", choices=("hann", "boxcar"), default=None, help="metric_paper: window [R] (None: hann)")
+    p.add_argument("--pairing", choices=("paired", "independent"), default=None,
+                   help="metric_paper: nominal record compared with seed k [R] (None: paired, the same seed)")
     p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
     p.add_argument("--max-memory", type=float, default=None, metavar="MB",
                    help="refuse a job estimated above this (default: the machine's available memory)")

@@ -138,7 +138,8 @@ def test_metric_paper_by_hand_from_scipy_spectra():
         assert m["metric_paper"] == pytest.approx(np.median(v), rel=1e-9)
         assert m["metric_paper_p05"] == pytest.approx(np.percentile(v, 5), rel=1e-9)
         assert m["metric_paper_p95"] == pytest.approx(np.percentile(v, 95), rel=1e-9)
-        assert m["metric_paper_ci_low"] <= m["metric_paper"] <= m["metric_paper_ci_high"]
+        # 6 seeds: fewer than MIN_SEEDS_FOR_INTERVAL, so no interval (test_bootstrap_median_interval checks one)
+        assert m["metric_paper_ci_low"] is None and m["metric_paper_ci_high"] is None
         assert m["metric_paper_seeds"] == 6
         floor = _by_hand(cu[0], cc[0], cu[2], cc[2], r.welch_omega, om, band)
         assert m["metric_paper_floor"] == pytest.approx(np.median(floor), rel=1e-9)

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..config import BAND
 from .metric import bootstrap_ci, ensemble_metric, per_record_metric
+from .paper_metric import metric_paper_from_result
 from .stability import combined_status, linear_verdict, simulated_verdict
 
 __all__ = ["ConfigSummary", "SUMMARY_KEYS", "summarize"]
@@ -39,6 +40,14 @@ class ConfigSummary(NamedTuple):
     metric_mean: float | None
     metric_ci_low: float | None
     metric_ci_high: float | None
+    # the paper's own estimator (issue 13, jaxfid.estimate.paper_metric): when the run has Welch spectra
+    metric_paper: float | None = None
+    metric_paper_p05: float | None = None
+    metric_paper_p95: float | None = None
+    metric_paper_ci_low: float | None = None
+    metric_paper_ci_high: float | None = None
+    metric_paper_seeds: int | None = None
+    metric_paper_floor: float | None = None
     hqsf: np.ndarray | None = None
 
     def row(self) -> dict:
@@ -48,12 +57,12 @@ class ConfigSummary(NamedTuple):
         return d
 
 
-#: Keys of one configuration's summary, in table order.
+#: Keys of one configuration's summary, in table order (the paper estimator's last).
 SUMMARY_KEYS = tuple(f for f in ConfigSummary._fields if f != "hqsf")
 
 
 def summarize(result, indices, nominal_index: int, nominal_B_index: int, band=BAND, *,
-              linear=None) -> list[ConfigSummary]:
+              linear=None, pairing: str = "paired") -> list[ConfigSummary]:
     """Status, stability and both metric versions of configurations of one job (SPEC 8).
 
     Parameters
@@ -71,9 +80,13 @@ def summarize(result, indices, nominal_index: int, nominal_B_index: int, band=BA
     linear : sequence of dict, optional
         Precomputed :func:`linear_verdict` per entry of ``result`` (``None`` entries are
         computed from ``result.models``).
+    pairing : {'paired', 'independent'}
+        [R] which nominal record ``metric_paper`` compares seed k with (when ``result`` has
+        Welch spectra: ``welch_cu``, ``welch_cc``, ``welch_omega``).
     """
     r = result
     om = r.omega
+    welch = getattr(r, "welch_cu", None) is not None
     i0, iB = nominal_index, nominal_B_index
     pr_floor = per_record_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band)
     floor = ensemble_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band)["metric"]
@@ -99,5 +112,7 @@ def summarize(result, indices, nominal_index: int, nominal_B_index: int, band=BA
             lo, hi = bootstrap_ci(pr)
             row.update(metric=em["metric"], metric_roll=em["metric_roll"], metric_heave=em["metric_heave"],
                        metric_mean=float(np.nanmean(pr)), metric_ci_low=lo, metric_ci_high=hi, hqsf=em["hqsf"])
+            if welch:
+                row.update(metric_paper_from_result(r, i, i0, iB, pairing=pairing, alive=ok, band=band))
         out.append(ConfigSummary(**row))
     return out

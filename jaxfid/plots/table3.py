@@ -119,22 +119,33 @@ def table3_figures(results_dir, out_dir) -> list[Path]:
     rows = {r["config"]: r for r in res["rows"]}
     for fname, names, title in (("fig19_metric_configs_1_6.png", [str(i) for i in range(1, 7)], "Fig. 19 configurations 1-6"),
                                 ("fig20_metric_configs_7_12.png", [str(i) for i in range(7, 13)], "Fig. 20 configurations 7-12")):
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig, ax = plt.subplots(figsize=(8, 4))
         x = np.arange(len(names) + 1)
         labels = ["nominal"] + names
+
         def val(n, k):
-            v = rows[n][k]
+            v = rows[n].get(k)
             return np.nan if v is None else v
+        w = 0.2
         m = [val(n, "metric") for n in labels]
         mm = [val(n, "metric_mean") for n in labels]
         lo = [val(n, "metric_mean") - val(n, "metric_ci_low") for n in labels]
         hi = [val(n, "metric_ci_high") - val(n, "metric_mean") for n in labels]
+        mp = [val(n, "metric_paper") for n in labels]
+        plo = [val(n, "metric_paper") - val(n, "metric_paper_p05") for n in labels]
+        phi = [val(n, "metric_paper_p95") - val(n, "metric_paper") for n in labels]
         pap = [np.nan if rows[n]["paper_metric"] is None else rows[n]["paper_metric"] for n in labels]
-        ax.bar(x - 0.27, m, 0.27, label="metric (ensemble HQSF)")
-        ax.bar(x, mm, 0.27, yerr=[lo, hi], capsize=3, label="metric_mean (per record) 95% CI")
-        ax.bar(x + 0.27, pap, 0.27, label="paper", color="0.6")
+        ax.bar(x - 1.5 * w, m, w, label="metric (ensemble HQSF)")
+        ax.bar(x - 0.5 * w, mm, w, yerr=[np.nan_to_num(lo), np.nan_to_num(hi)], capsize=3,
+               label="metric_mean (per record, independent nominal), 95% CI")
+        ax.bar(x + 0.5 * w, mp, w, yerr=[np.nan_to_num(plo), np.nan_to_num(phi)], capsize=3, color="C2",
+               label="metric_paper (paired Welch, median), 5-95% of seeds")
+        ax.bar(x + 1.5 * w, pap, w, label="paper (Table 3)", color="0.6")
         ax.axhline(rows["nominal"]["noise_floor"], color="C0", ls=":", lw=1, label="noise floor (metric)")
         ax.axhline(rows["nominal"]["noise_floor_mean"], color="C1", ls=":", lw=1, label="noise floor (metric_mean)")
+        if rows["nominal"].get("metric_paper_floor") is not None:
+            ax.axhline(rows["nominal"]["metric_paper_floor"], color="C2", ls=":", lw=1,
+                       label="floor (metric_paper vs the independent nominal)")
         for xi, n in zip(x, labels):
             if rows[n]["status"] == "unstable":
                 ax.text(xi, 0.02, "Unstable", rotation=90, ha="center", va="bottom", fontsize=8)

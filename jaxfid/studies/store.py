@@ -32,7 +32,10 @@ FILE_MODE = 0o644
 #: columns, a sweep's ``results.csv`` after its parameters), in this order.
 RESULT_COLUMNS = ("status", "metric", "metric_roll", "metric_heave", "metric_mean", "metric_ci_low", "metric_ci_high",
                   "noise_floor", "noise_floor_mean", "unstable_fraction", "linear_stable", "seeds",
-                  "linear_spectral_radius", "linear_growth_per_s", "rms_error_y_ft", "rms_error_h_ft")
+                  "linear_spectral_radius", "linear_growth_per_s", "rms_error_y_ft", "rms_error_h_ft",
+                  # the paper's own estimator (issue 13), appended
+                  "metric_paper", "metric_paper_p05", "metric_paper_p95", "metric_paper_ci_low", "metric_paper_ci_high",
+                  "metric_paper_seeds", "metric_paper_floor")
 
 
 def write_atomic(path, write) -> Path:

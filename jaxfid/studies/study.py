@@ -93,7 +93,7 @@ SIMULATOR_FIELDS = ("name", "motion", "dvar", "ts", "del_m", "del_v", "motion_ov
 
 _STUDY_KEYS = ("name", "description", "base", "grid", "parameters", "seeds", "outputs", "run")
 _SEEDS_KEYS = ("count", "start")
-_OUTPUT_KEYS = ("keep", "band")
+_OUTPUT_KEYS = ("keep", "band", "welch_segment", "window", "pairing")
 _KEEP = ("hqsf", "hqsf_per_record")
 _RUN_KEYS = ("dtype", "configs_per_chunk", "seeds_per_chunk", "memory_mb")
 _RANGE_KEYS = ("start", "stop", "step")
@@ -141,6 +141,8 @@ class Study:
     seeds: np.ndarray
     keep: tuple
     band: tuple
+    welch: object  # jaxfid.config.WelchOptions of metric_paper
+    pairing: str
     dtype: str
     configs_per_chunk: int
     seeds_per_chunk: int
@@ -484,6 +486,17 @@ def _resolve(raw: dict) -> Study:
     if not (w0 - 1e-12 <= lo < hi <= w1 + 1e-12):
         raise ValueError(f"outputs.band: need {w0} <= low < high <= {w1} rad/s (the metric's frequency grid), "
                          f"got {band!r}")
+    from ..config import WELCH_SEGMENT, WelchOptions, validate_pairing
+
+    seg = outs.get("welch_segment", WELCH_SEGMENT)
+    if not _is_num(seg):
+        raise ValueError(f"outputs.welch_segment: expected a number of seconds, got {seg!r}")
+    try:
+        welch = WelchOptions(segment=float(seg), window=outs.get("window", "hann"))
+        welch.steps(base.dt, base.duration)
+        pairing = validate_pairing(outs.get("pairing", "paired"))
+    except ValueError as exc:
+        raise ValueError(f"outputs: {exc}") from None
     # run
     run = raw.get("run", {})
     _check_keys(run, _RUN_KEYS, "run")
@@ -500,11 +513,12 @@ def _resolve(raw: dict) -> Study:
         "name": name, "description": desc, "base": _config_table(base), "grid": grid,
         "parameters": {n: list(v) for n, v in resolved_params},
         "seeds": {"count": count, "start": start},
-        "outputs": {"keep": list(keep), "band": [lo, hi]},
+        "outputs": {"keep": list(keep), "band": [lo, hi], "welch_segment": float(welch.segment), "window": welch.window,
+                    "pairing": pairing},
         "run": {"dtype": dtype, "configs_per_chunk": cpc, "seeds_per_chunk": spc, "memory_mb": float(mem)},
     }
     return Study(name, desc, base, grid, tuple(resolved_params), tuple(points), tuple(configs),
-                 np.arange(start, start + count, dtype=np.int64), keep, (lo, hi), dtype, cpc, spc, float(mem),
+                 np.arange(start, start + count, dtype=np.int64), keep, (lo, hi), welch, pairing, dtype, cpc, spc, float(mem),
                  resolved, _study_hash(resolved))
 
 
@@ -658,6 +672,7 @@ def _plan(study: Study) -> _Plan:
 # -- execution --------------------------------------------------------------------------
 #: the reductions a chunk file holds (per run and seed); see :func:`jaxfid.studies.store.save_chunk`
 _GATHER_FIELDS = ("C", "U", "alive", "env", "rms_err", "max_err", "diverge_step")
+_WELCH_GATHER = ("welch_cu", "welch_cc")  # metric_paper's spectra (issue 13)
 
 BUILTIN_STUDIES = ("table3", "delays", "dvar")
 
@@ -868,7 +883,8 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     chunks = [Chunk(tuple(plan.runs[j].cfg for j in ch.runs),
                     np.stack([study.seeds[ch.s0:ch.s1] + plan.runs[j].seed_offset for j in ch.runs]), ch.fname)
               for ch in todo]
-    timing_engine = execute(chunks, dtype=study.dtype, save=save, done=done, devices=devices) if chunks else {}
+    timing_engine = execute(chunks, dtype=study.dtype, save=save, done=done, devices=devices,
+                            welch=study.welch) if chunks else {}
     t_chunks = time.perf_counter() - t0
     _barrier("study-chunks", barrier_timeout_s)
     timing = {"wall_s": None, "chunks_s": t_chunks, "chunks_computed": len(todo), "chunks_skipped": skipped,
@@ -891,11 +907,13 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
 class _Arrays:
     """Just what :func:`jaxfid.estimate.summary.summarize` reads."""
 
-    def __init__(self, configs, omega, data):
+    def __init__(self, configs, omega, data, welch_omega=None):
         self.configs = configs
         self.omega = omega
         self.C, self.U = data["C"], data["U"]
         self.alive, self.env, self.rms_err = data["alive"], data["env"], data["rms_err"]
+        self.welch_cu, self.welch_cc = data.get("welch_cu"), data.get("welch_cc")
+        self.welch_omega = welch_omega
         self.models = None
 
 
@@ -919,19 +937,30 @@ def _gather(study, plan, cdir, gi, bi) -> dict:
         d["C"], d["U"] = dc[:, :, :2], dc[:, :, 2:]
         d["rms_err"] = np.sqrt(d.pop("sse") / steps)
         d["max_err"] = d.pop("maxerr")
+        if "welch_cu" in d:
+            d["welch_cu"] = dft_view(d["welch_cu"])
         if not out:
             runs = [int(j) for j in d["runs"]]
             out["index"] = {j: k for k, j in enumerate(runs)}
             out["linear"] = [{"stable": bool(d["lin_stable"][k]), "spectral_radius": float(d["lin_rho"][k]),
                               "growth_per_s": float(d["lin_growth"][k])} for k in range(len(runs))]
-            for f in _GATHER_FIELDS:
+            for f in _GATHER_FIELDS + _WELCH_GATHER:
+                if f not in d:
+                    continue
                 a = d[f]
                 dt = cdt if f in ("C", "U") else a.dtype
                 out[f] = np.empty((a.shape[0], n_seeds) + a.shape[2:], dt)
-        for f in _GATHER_FIELDS:
-            out[f][:, c.s0:c.s1] = d[f]
+        for f in _GATHER_FIELDS + _WELCH_GATHER:
+            if f in out:
+                out[f][:, c.s0:c.s1] = d[f]
         del d
     return out
+
+
+def _welch_omega(study: Study, cfg: SimConfig):
+    from .engine import kernel_welch
+
+    return kernel_welch(study.welch, cfg, study.band).omega(cfg.dt)
 
 
 def _cellp(v) -> str:
@@ -983,10 +1012,10 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
         picks = [get(j) for j in js]
         # the DFTs as views into the block arrays (summarize indexes them by run)
         data = {f: ([bd[f][k] for bd, k in picks] if f in ("C", "U") else np.stack([bd[f][k] for bd, k in picks]))
-                for f in _GATHER_FIELDS}
-        arr = _Arrays([plan.runs[j].cfg for j in js], om, data)
+                for f in _GATHER_FIELDS + _WELCH_GATHER if all(f in bd for bd, _ in picks)}
+        arr = _Arrays([plan.runs[j].cfg for j in js], om, data, welch_omega=_welch_omega(study, plan.runs[js[0]].cfg))
         lin = [bd["linear"][k] for bd, k in picks]
-        res = summarize(arr, range(len(pts)), len(pts), len(pts) + 1, study.band, linear=lin)
+        res = summarize(arr, range(len(pts)), len(pts), len(pts) + 1, study.band, linear=lin, pairing=study.pairing)
         for k, (i, s) in enumerate(zip(pts, res)):
             summaries[i] = s
             if s.hqsf is not None:
@@ -1005,7 +1034,8 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
     arrays = {"omega": om, "point": np.arange(n_pts), "parameter_names": np.array(names)}
     for k, n in enumerate(names):
         arrays[f"param_{n}"] = np.array([pt[k] for pt in study.points])
-    for c in ("metric", "metric_roll", "metric_heave", "metric_mean", "metric_ci_low", "metric_ci_high",
+    for c in ("metric", "metric_roll", "metric_heave", "metric_mean", "metric_ci_low", "metric_ci_high", "metric_paper",
+              "metric_paper_p05", "metric_paper_p95", "metric_paper_ci_low", "metric_paper_ci_high", "metric_paper_floor",
               "unstable_fraction", "linear_spectral_radius", "linear_growth_per_s"):
         arrays[c] = np.array([np.nan if getattr(s, c) is None else float(getattr(s, c)) for s in summaries])
     arrays["linear_stable"] = np.array([bool(s.linear_stable) for s in summaries])
@@ -1102,7 +1132,8 @@ def mirror_comparison(rows, a: str = "del_m", b: str = "del_v") -> dict:
 
 
 # -- one configuration, in memory ---------------------------------------------------------
-def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bool = False, progress=None):
+def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bool = False, progress=None,
+             welch=None, pairing: str = "paired"):
     """Every metric column of ``table3.csv`` for one configuration, in memory: the
     configuration, its nominal on the same seeds (``metric``) and the nominal's
     independent ensemble on seeds ``+ NOMINAL_B_OFFSET`` (``metric_mean``, the floors),
@@ -1127,7 +1158,9 @@ def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bo
 
     check_duration(cfg.duration, BAND if band is None else band, stacklevel=3)
     nom = _nominal_for(cfg)
+    from ..config import WelchOptions
+
     r = simulate([cfg, replace(nom, name="nominal"), replace(nom, name="nominal_B")], [s, s, s + NOMINAL_B_OFFSET],
-                 dtype=dtype, records=records, progress=progress)
-    summ = summarize(r, [0], 1, 2, **({} if band is None else {"band": tuple(band)}))[0]
+                 dtype=dtype, records=records, progress=progress, welch=welch or WelchOptions())
+    summ = summarize(r, [0], 1, 2, pairing=pairing, **({} if band is None else {"band": tuple(band)}))[0]
     return summ, r

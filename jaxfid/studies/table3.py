@@ -29,12 +29,17 @@ DEFAULT_SEEDS = 128
 #: the columns of ``table3.csv``; columns other issues add are appended after these
 COLUMNS = ("config,motion,dvar_pos,dvar_rate,ts,del_m,del_v,status,metric,metric_roll,metric_heave,metric_mean,"
            "metric_ci_low,metric_ci_high,noise_floor,noise_floor_mean,unstable_fraction,linear_stable,seeds,"
-           "paper_metric,paper_status").split(",")
+           "paper_metric,paper_status,"
+           # the paper's own estimator (issue 13), appended after the columns of before
+           "metric_paper,metric_paper_p05,metric_paper_p95,metric_paper_ci_low,metric_paper_ci_high,metric_paper_seeds,"
+           "metric_paper_floor").split(",")
 
 
 def table3_study(seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", chunk: int | None = None,
-                 duration: float | None = None, seed0: int = 0, overrides: dict | None = None):
-    """The built-in Table 3 study with the given seeds and run settings."""
+                 duration: float | None = None, seed0: int = 0, overrides: dict | None = None,
+                 welch_segment: float | None = None, window: str | None = None, pairing: str | None = None):
+    """The built-in Table 3 study with the given seeds, run and estimator settings
+    (``welch_segment``, ``window``, ``pairing``: ``metric_paper``'s [R] options)."""
     if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 2:
         raise ValueError(f"seeds must be an integer >= 2 (bootstrap interval, ensemble estimate), got {seeds!r}")
     raw = builtin_study("table3")
@@ -44,6 +49,9 @@ def table3_study(seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", chunk: i
     raw["base"] = base
     raw["seeds"] = {"count": int(seeds), "start": int(seed0)}
     raw["run"] = {"dtype": dtype, **({} if chunk is None else {"seeds_per_chunk": int(chunk)})}
+    for k, v in (("welch_segment", welch_segment), ("window", window), ("pairing", pairing)):
+        if v is not None:
+            raw.setdefault("outputs", {})[k] = v
     if chunk is not None and (isinstance(chunk, bool) or chunk < 1):
         raise ValueError(f"chunk must be an integer >= 1 seed, got {chunk!r}")
     return resolve_study(raw, where="table3")
@@ -89,7 +97,9 @@ def reproduce(out_dir, seeds: int = DEFAULT_SEEDS, *, study=None, dtype: str = "
         "settings": {"seeds": int(study.seeds.size), "seed0": int(study.seeds[0]),
                      "nominal_B_seed0": int(study.seeds[0] + NOMINAL_B_OFFSET), "dtype": study.dtype,
                      "band_rad_s": list(study.band), "configs": {n: config_to_dict(c) for n, c in zip(names, study.configs)},
-                     "omega_grid": [float(om[0]), float(om[-1]), float(om[1] - om[0])], "study_hash": study.hash},
+                     "omega_grid": [float(om[0]), float(om[-1]), float(om[1] - om[0])], "study_hash": study.hash,
+                     "metric_paper": {"welch_segment_s": study.welch.segment, "window": study.welch.window,
+                                      "pairing": study.pairing}},
         "timing": r["timing"], "versions": versions(),
     }
     res["analytic"] = analytic_nominal_hqsf(study.configs[names.index("nominal")] if "nominal" in names else study.base, om)
@@ -153,18 +163,33 @@ def write_nominal_records(rec, out_dir) -> Path:
 def format_table3(res: dict) -> str:
     f = lambda v, nd=3: "" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
     lines = [f"{'cfg':8s} {'motion':7s} {'dvar':9s} {'del_m':>6s} {'del_v':>6s} {'status':9s} {'metric':>7s} "
-             f"{'roll':>6s} {'heave':>6s} {'mean [95% CI]':>22s} {'unst.fr':>7s} {'lin':>5s} {'paper':>8s}"]
+             f"{'roll':>6s} {'heave':>6s} {'mean [95% CI]':>22s} {'paper est. [5-95%]':>20s} {'unst.fr':>7s} {'lin':>5s} "
+             f"{'paper':>8s}"]
     for r in res["rows"]:
         dv = f"{r['dvar_pos']:g}" + (f"/{r['dvar_rate']:g}" if r["dvar_rate"] != r["dvar_pos"] else "")
         ci = "" if r["metric_mean"] is None else f"{r['metric_mean']:.3f}" + (
             "" if r["metric_ci_low"] is None else f" [{r['metric_ci_low']:.3f},{r['metric_ci_high']:.3f}]")
         paper = "Unstable" if r["paper_metric"] is None else f"{r['paper_metric']:.2f}"
+        mp = "" if r.get("metric_paper") is None else (
+            f"{r['metric_paper']:.3f} [{r['metric_paper_p05']:.2f},{r['metric_paper_p95']:.2f}]")
         lines.append(
             f"{r['config']:8s} {r['motion']:7s} {dv:9s} {f(r['del_m']):>6s} {f(r['del_v']):>6s} {r['status']:9s} "
-            f"{f(r['metric']):>7s} {f(r['metric_roll']):>6s} {f(r['metric_heave']):>6s} {ci:>22s} "
+            f"{f(r['metric']):>7s} {f(r['metric_roll']):>6s} {f(r['metric_heave']):>6s} {ci:>22s} {mp:>20s} "
             f"{r['unstable_fraction']:7.2f} {'yes' if r['linear_stable'] else 'NO':>5s} {paper:>8s}")
     r0 = res["rows"][0]
+    fp = "" if r0.get("metric_paper_floor") is None else f", metric_paper {r0['metric_paper_floor']:.3f}"
     lines.append(f"noise floors (nominal vs an independent nominal ensemble): metric {r0['noise_floor']:.3f}, "
-                 f"metric_mean {r0['noise_floor_mean']:.3f}; seeds per configuration: {r0['seeds']}")
+                 f"metric_mean {r0['noise_floor_mean']:.3f}{fp}; seeds per configuration: {r0['seeds']}")
+    paired = [(r["metric_paper"], r["paper_metric"]) for r in res["rows"]
+              if r.get("metric_paper") is not None and r["paper_metric"] is not None and r["config"] != "nominal"]
+    if len(paired) >= 3:
+        from scipy.stats import spearmanr
+
+        a, b = np.array(paired).T
+        inside = sum(r["metric_paper_p05"] <= r["paper_metric"] <= r["metric_paper_p95"] for r in res["rows"]
+                     if r.get("metric_paper") is not None and r["paper_metric"] is not None and r["config"] != "nominal")
+        lines.append(f"metric_paper against the paper's column ({len(paired)} stable configurations): MAE "
+                     f"{np.mean(np.abs(a - b)):.3f}, Spearman {spearmanr(a, b).statistic:.2f}; {inside} of {len(paired)} "
+                     f"paper values inside their 5-95% bands")
     return "\n".join(lines)
 
