@@ -493,8 +493,8 @@ def _resolve(raw: dict) -> Study:
         raise ValueError(f"outputs.welch_segment: expected a number of seconds, got {seg!r}")
     try:
         welch = WelchOptions(segment=float(seg), window=outs.get("window", "hann"))
-        welch.steps(base.dt, base.duration)
         pairing = validate_pairing(outs.get("pairing", "paired"))
+        welch = default_welch(welch, configs, explicit="welch_segment" in outs)
     except ValueError as exc:
         raise ValueError(f"outputs: {exc}") from None
     # run
@@ -513,13 +513,32 @@ def _resolve(raw: dict) -> Study:
         "name": name, "description": desc, "base": _config_table(base), "grid": grid,
         "parameters": {n: list(v) for n, v in resolved_params},
         "seeds": {"count": count, "start": start},
-        "outputs": {"keep": list(keep), "band": [lo, hi], "welch_segment": float(welch.segment), "window": welch.window,
-                    "pairing": pairing},
+        "outputs": {"keep": list(keep), "band": [lo, hi],
+                    **({} if welch is None else {"welch_segment": float(welch.segment)}),  # none: no metric_paper
+                    "window": outs.get("window", "hann"), "pairing": pairing},
         "run": {"dtype": dtype, "configs_per_chunk": cpc, "seeds_per_chunk": spc, "memory_mb": float(mem)},
     }
     return Study(name, desc, base, grid, tuple(resolved_params), tuple(points), tuple(configs),
                  np.arange(start, start + count, dtype=np.int64), keep, (lo, hi), welch, pairing, dtype, cpc, spc, float(mem),
                  resolved, _study_hash(resolved))
+
+
+def default_welch(welch, configs, *, explicit: bool):
+    """``metric_paper``'s Welch options for runs of ``configs``: ``welch`` when every run
+    holds two segments; otherwise an error if the segment was given (``explicit``), or None
+    (no ``metric_paper``: its cells stay empty) with a warning when it is the default."""
+    import warnings
+
+    try:
+        for d in sorted({(c.dt, c.duration) for c in configs}):
+            welch.steps(*d)
+    except ValueError as exc:
+        if explicit:
+            raise
+        warnings.warn(f"metric_paper is not computed: {exc} (the default welch_segment; give a shorter "
+                      f"outputs.welch_segment or longer runs)", stacklevel=3)
+        return None
+    return welch
 
 
 def _study_hash(resolved: dict) -> str:
@@ -960,7 +979,7 @@ def _gather(study, plan, cdir, gi, bi) -> dict:
 def _welch_omega(study: Study, cfg: SimConfig):
     from .engine import kernel_welch
 
-    return kernel_welch(study.welch, cfg, study.band).omega(cfg.dt)
+    return None if study.welch is None else kernel_welch(study.welch, cfg, study.band).omega(cfg.dt)
 
 
 def _cellp(v) -> str:
@@ -1160,7 +1179,9 @@ def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bo
     nom = _nominal_for(cfg)
     from ..config import WelchOptions
 
+    wopts = default_welch(WelchOptions() if welch in (None, True) else (
+        WelchOptions(segment=float(welch)) if _is_num(welch) else welch), [cfg], explicit=welch not in (None, True))
     r = simulate([cfg, replace(nom, name="nominal"), replace(nom, name="nominal_B")], [s, s, s + NOMINAL_B_OFFSET],
-                 dtype=dtype, records=records, progress=progress, welch=welch or WelchOptions())
+                 dtype=dtype, records=records, progress=progress, welch=wopts)
     summ = summarize(r, [0], 1, 2, pairing=pairing, **({} if band is None else {"band": tuple(band)}))[0]
     return summ, r

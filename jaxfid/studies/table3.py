@@ -98,8 +98,8 @@ def reproduce(out_dir, seeds: int = DEFAULT_SEEDS, *, study=None, dtype: str = "
                      "nominal_B_seed0": int(study.seeds[0] + NOMINAL_B_OFFSET), "dtype": study.dtype,
                      "band_rad_s": list(study.band), "configs": {n: config_to_dict(c) for n, c in zip(names, study.configs)},
                      "omega_grid": [float(om[0]), float(om[-1]), float(om[1] - om[0])], "study_hash": study.hash,
-                     "metric_paper": {"welch_segment_s": study.welch.segment, "window": study.welch.window,
-                                      "pairing": study.pairing}},
+                     "metric_paper": None if study.welch is None else {
+                         "welch_segment_s": study.welch.segment, "window": study.welch.window, "pairing": study.pairing}},
         "timing": r["timing"], "versions": versions(),
     }
     res["analytic"] = analytic_nominal_hqsf(study.configs[names.index("nominal")] if "nominal" in names else study.base, om)
