@@ -3,7 +3,7 @@
 
     python experiments/metric_paper_table3.py         # 128 seeds (Table 3's default)
 
-Same runs as ``jaxfid.studies.table3.run_table3`` (configurations on seeds 0..N-1, the
+Same runs as ``jaxfid reproduce`` (the built-in Table 3 study) (configurations on seeds 0..N-1, the
 independent nominal on seeds + 10**6), with the Welch spectra on (default 10 s Hann), the
 records used chosen as there (alive and not flagged by the simulated verdict); prints
 ``metric_paper`` with its 5-95% band, the bootstrap interval, seeds used, the floor and

@@ -646,7 +646,7 @@ def _nominal_for(cfg: SimConfig) -> SimConfig:
 
 
 def _layout_key(cfg: SimConfig) -> tuple:
-    # what rollout.simulate requires to be shared by configurations run together
+    # what configurations run together must share (jaxfid.discrete.same_layout_fields)
     return (cfg.model_key(), cfg.cues, cfg.ts, cfg.clip, cfg.bound)
 
 
