@@ -28,6 +28,7 @@ def parse():
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
     ap.add_argument("--figures", action="store_true", help="include the figures (off by default)")
+    ap.add_argument("--no-metric-paper", action="store_true", help="leave out metric_paper (its Welch spectra)")
     ap.add_argument("--duration", type=float, default=None,
                     help="run length, s (default the configurations' 60 s; memory does not depend on it)")
     return ap.parse_args()
@@ -56,7 +57,7 @@ def main():
         seeds = a.seeds
         argv = ["reproduce", "--seeds", str(seeds), "--dtype", a.dtype, "--out", out]
         argv += [] if a.duration is None else ["--duration", str(a.duration)]
-        rc = cli(argv + ([] if a.figures else ["--no-figures"]))
+        rc = cli(argv + ([] if a.figures else ["--no-figures"]) + (["--no-metric-paper"] if a.no_metric_paper else []))
     wall = time.perf_counter() - t
     compile_s = compile_seconds() - c0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
@@ -68,7 +69,7 @@ def main():
     line = {"wall_s": wall, "compile_s": compile_s, "peak_rss_mb": peak, "seeds": seeds, "dtype": a.dtype,
             "devices": jax.device_count(), "simulate_s": timing.get("wall_s"),
             "chunks": timing.get("chunks_computed"), "duration_s": a.duration,
-            "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick)}
+            "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick), "metric_paper": not a.no_metric_paper}
     print(json.dumps(line, default=float))
     return rc
 

@@ -169,7 +169,8 @@ def cmd_reproduce(args) -> int:
 
     out = check_out_dir(args.out)
     study = table3_study(args.seeds, dtype=args.dtype, chunk=args.chunk, duration=args.duration,
-                         welch_segment=args.welch_segment, window=args.window, pairing=args.pairing)
+                         welch_segment=args.welch_segment, window=args.window, pairing=args.pairing,
+                         metric_paper=not args.no_metric_paper)
     print(f"jaxfid reproduce: Table 3, {args.seeds} seeds per configuration, {args.dtype}; writing to {out}", flush=True)
     print(memory_note(len(set(study.configs)) + 1, args.seeds, study.base.steps, dtype=args.dtype, chunk=study.seeds_per_chunk),
           flush=True)
@@ -412,6 +413,22 @@ def cmd_calibrate(args) -> int:
 
 
 # -- parser ---------------------------------------------------------------------------------
+def _devices(text: str) -> int:
+    """``--devices``: an integer >= 1 (above the core count: allowed, with a warning)."""
+    import os
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    if n > (os.cpu_count() or 1):
+        print(f"jaxfid: warning: --devices {n} is more than this machine's {os.cpu_count()} cores; the extra devices "
+              f"share cores and run no faster", file=sys.stderr)
+    return n
+
+
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
     """--help shows every default."""
 
@@ -461,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-memory", type=float, default=None, metavar="MB",
                    help="refuse a job estimated above this (default: the machine's available memory)")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
+    p.add_argument("--devices", type=_devices, default=None, help="host devices to shard seeds over (default: one per core)")
     p.set_defaults(func=cmd_simulate)
     p = add("reproduce", "Table 3 reproduction (the main job)")
     p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per configuration")
@@ -476,10 +493,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", choices=("hann", "boxcar"), default=None, help="metric_paper: window [R] (None: hann)")
     p.add_argument("--pairing", choices=("paired", "independent"), default=None,
                    help="metric_paper: nominal record compared with seed k [R] (None: paired, the same seed)")
+    p.add_argument("--no-metric-paper", action="store_true",
+                   help="leave out metric_paper (its Welch spectra cost about 10%% of the rollout and 2-3 s of compile)")
     p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
     p.add_argument("--max-memory", type=float, default=None, metavar="MB",
                    help="refuse a job estimated above this (default: the machine's available memory)")
-    p.add_argument("--devices", type=int, default=None, help="host devices to shard seeds over (default: one per core)")
+    p.add_argument("--devices", type=_devices, default=None, help="host devices to shard seeds over (default: one per core)")
     _processes_args(p)
     p.set_defaults(func=cmd_reproduce)
     p = add("figures", "run the studies every figure needs (resumable), then draw them")
@@ -489,7 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=32, help="seeds per Table 3 configuration")
     p.add_argument("--remnant-seeds", type=int, default=None, help="seeds per remnant PSD (default 16)")
     p.add_argument("--quick", action="store_true", help="2 seeds, 8 s runs, no calibration (CI smoke test)")
-    p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
+    p.add_argument("--devices", type=_devices, default=None, help="host devices (default: one per core)")
     p.set_defaults(func=cmd_figures)
     p = add("sweep", "run (or continue) a study: a grid of configurations x seeds in resumable chunks (docs/sweeps.md)")
     p.add_argument("study", help="study file (TOML) or a built-in study's name (table3, delays, dvar)")
@@ -497,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
     p.add_argument("--max-memory", type=float, default=None, metavar="MB",
                    help="refuse a job estimated above this (default: the machine's available memory)")
-    p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
+    p.add_argument("--devices", type=_devices, default=None, help="host devices (default: one per core)")
     _processes_args(p)
     p.set_defaults(func=cmd_sweep)
     p = add("plot", "map (two parameters) or line (one) of a finished study")

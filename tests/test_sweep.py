@@ -73,14 +73,14 @@ def _kill_after_first_chunk(study, out, *, delay: float, extra: float = 0.0):
                             stderr=subprocess.PIPE)
     t0 = time.monotonic()
     chunks = out / "chunks"
-    while not (chunks.is_dir() and any(chunks.glob("g*.npz"))):
+    while not (chunks.is_dir() and any(chunks.glob("g*-s*.npz"))):
         assert proc.poll() is None, proc.stderr.read().decode()
         assert time.monotonic() - t0 < 120, "no chunk written within 120 s"
         time.sleep(0.01)
     time.sleep(extra)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    return {p.name for p in chunks.glob("g*.npz")}, proc.returncode
+    return {p.name for p in chunks.glob("g*-s*.npz")}, proc.returncode
 
 
 def test_killed_sweep_resumes_to_identical_results(tiny_run, tmp_path):

@@ -85,6 +85,8 @@ NOMINAL_B_OFFSET = 10**6
 MAX_SEED = NOMINAL_B_OFFSET
 #: seconds the processes of a multi-process study wait for each other at the barrier
 BARRIER_TIMEOUT_S = 3600
+#: a study whose estimate is below this keeps its computed chunks in memory for its outputs
+KEEP_IN_MEMORY_BYTES = 1 << 30
 
 #: Fields of SimConfig that describe the *simulator* (Table 3's columns and the motion
 #: filters); the nominal reference keeps its own values of these and takes every other
@@ -93,7 +95,7 @@ SIMULATOR_FIELDS = ("name", "motion", "dvar", "ts", "del_m", "del_v", "motion_ov
 
 _STUDY_KEYS = ("name", "description", "base", "grid", "parameters", "seeds", "outputs", "run")
 _SEEDS_KEYS = ("count", "start")
-_OUTPUT_KEYS = ("keep", "band", "welch_segment", "window", "pairing")
+_OUTPUT_KEYS = ("keep", "band", "metric_paper", "welch_segment", "window", "pairing")
 _KEEP = ("hqsf", "hqsf_per_record")
 _RUN_KEYS = ("dtype", "configs_per_chunk", "seeds_per_chunk", "memory_mb")
 _RANGE_KEYS = ("start", "stop", "step")
@@ -494,7 +496,10 @@ def _resolve(raw: dict) -> Study:
     try:
         welch = WelchOptions(segment=float(seg), window=outs.get("window", "hann"))
         pairing = validate_pairing(outs.get("pairing", "paired"))
-        welch = default_welch(welch, configs, explicit="welch_segment" in outs)
+        on = outs.get("metric_paper", True)
+        if not isinstance(on, bool):
+            raise ValueError(f"metric_paper: expected true/false, got {on!r}")
+        welch = default_welch(welch, configs, explicit="welch_segment" in outs) if on else None
     except ValueError as exc:
         raise ValueError(f"outputs: {exc}") from None
     # run
@@ -514,6 +519,7 @@ def _resolve(raw: dict) -> Study:
         "parameters": {n: list(v) for n, v in resolved_params},
         "seeds": {"count": count, "start": start},
         "outputs": {"keep": list(keep), "band": [lo, hi],
+                    **({"metric_paper": False} if welch is None and outs.get("metric_paper", True) is False else {}),
                     **({} if welch is None else {"welch_segment": float(welch.segment)}),  # none: no metric_paper
                     "window": outs.get("window", "hann"), "pairing": pairing},
         "run": {"dtype": dtype, "configs_per_chunk": cpc, "seeds_per_chunk": spc, "memory_mb": float(mem)},
@@ -674,6 +680,9 @@ def _plan(study: Study) -> _Plan:
             groups.append([])
         groups[gkeys[gk]].append(j)
     n_seeds = study.seeds.size
+    # seed chunks balanced (at most seeds_per_chunk, all but the last of one size): chunks of
+    # one shape share one compiled kernel
+    spc = -(-n_seeds // -(-n_seeds // study.seeds_per_chunk))
     blocks, chunks = [], []
     for gi, g in enumerate(groups):
         nb = -(-len(g) // study.configs_per_chunk)
@@ -682,8 +691,8 @@ def _plan(study: Study) -> _Plan:
         blocks.append(tuple(bl))
         for bi, b in enumerate(bl):
             padded = b + (b[-1],) * (K - len(b))
-            for si, s0 in enumerate(range(0, n_seeds, study.seeds_per_chunk)):
-                chunks.append(_Chunk(gi, bi, si, padded, len(b), s0, min(s0 + study.seeds_per_chunk, n_seeds)))
+            for si, s0 in enumerate(range(0, n_seeds, spc)):
+                chunks.append(_Chunk(gi, bi, si, padded, len(b), s0, min(s0 + spc, n_seeds)))
     return _Plan(tuple(runs), tuple(point_run), tuple(point_nom), tuple(tuple(g) for g in groups), tuple(blocks),
                  tuple(chunks))
 
@@ -871,19 +880,21 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     if progress and skipped:
         progress(skipped, total)
     by_name = {ch.fname: ch for ch in todo}
+    # the chunks computed here stay in memory for the outputs when the whole study fits
+    # (KEEP_IN_MEMORY_BYTES); others are read back from the store
+    kept = {}
+    keep_in_memory = pc == 1 and study_memory_bytes(study) <= KEEP_IN_MEMORY_BYTES
+
+    models = {}  # (group, block) -> the block's discrete models, for the linear verdicts after the run
 
     def save(chunk, arrays, prob):
-        from ..estimate.stability import linear_verdict
-
         ch = by_name[chunk.name]
         n = ch.n_real
         a = {f: v[:n] for f, v in arrays.items()}
-        if ch.sblock == 0:
-            lins = [linear_verdict(md) for md in prob.models[:n]]
-            a["lin_stable"] = np.array([v["stable"] for v in lins])
-            a["lin_rho"] = np.array([v["spectral_radius"] for v in lins])
-            a["lin_growth"] = np.array([v["growth_per_s"] for v in lins])
+        models.setdefault((ch.group, ch.block), prob.models[:n])
         save_chunk(cdir / ch.fname, a, study_hash=study.hash, runs=ch.runs[:n])
+        if keep_in_memory:  # what the outputs read back: no second trip through the disk
+            kept[ch.fname] = {**a, "runs": np.asarray(ch.runs[:n])}
 
     def done(chunk, arrays, prob):
         nonlocal traj_left
@@ -904,6 +915,10 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
               for ch in todo]
     timing_engine = execute(chunks, dtype=study.dtype, save=save, done=done, devices=devices,
                             welch=study.welch) if chunks else {}
+    # the linear verdicts once per block, after the runs (computed while a chunk runs they would
+    # compete with it for the cores)
+    for (gi, bi), mds in models.items():
+        _save_linear(study, cdir / _linear_name(gi, bi), mds)
     t_chunks = time.perf_counter() - t0
     _barrier("study-chunks", barrier_timeout_s)
     timing = {"wall_s": None, "chunks_s": t_chunks, "chunks_computed": len(todo), "chunks_skipped": skipped,
@@ -911,7 +926,13 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     if pi != 0:
         return {"paths": [], "rows": [], "summaries": [], "timing": timing, "chunks": (len(todo), skipped),
                 "study": study, "plan": plan}
-    paths, rows, summaries, extra = _write_outputs(study, plan, out)
+    for gi, bl in enumerate(plan.blocks):  # a resumed study whose block finished in an earlier run
+        for bi, b in enumerate(bl):
+            if not chunk_done(cdir / _linear_name(gi, bi), study.hash):
+                from ..discrete import build_discrete
+
+                _save_linear(study, cdir / _linear_name(gi, bi), [build_discrete(plan.runs[j].cfg) for j in b])
+    paths, rows, summaries, extra = _write_outputs(study, plan, out, kept=kept)
     timing["wall_s"] = time.perf_counter() - t0
     doc = {"versions": versions(), "study_hash": study.hash, "last_run": timing}
     p_v = out / "versions.json"
@@ -936,7 +957,7 @@ class _Arrays:
         self.models = None
 
 
-def _gather(study, plan, cdir, gi, bi) -> dict:
+def _gather(study, plan, cdir, gi, bi, kept=None) -> dict:
     """One block's runs over all seeds: ``{"index": {run: row}, "linear": [...], field:
     array (runs, seeds, ...)}``, filled chunk by chunk (one chunk in memory at a time, no
     concatenated copies); the DFTs in :func:`jaxfid.studies.engine.dft_store_dtype` of the
@@ -949,7 +970,7 @@ def _gather(study, plan, cdir, gi, bi) -> dict:
     steps = plan.runs[chs[0].runs[0]].cfg.steps
     out = {}
     for c in chs:
-        d = load_chunk(cdir / c.fname, study.hash)
+        d = dict(kept.pop(c.fname)) if kept and c.fname in kept else load_chunk(cdir / c.fname, study.hash)
         if d is None:
             raise ValueError(f"{cdir / c.fname}: chunk missing or unreadable; rerun the study")
         dc = dft_view(d.pop("dft"))
@@ -961,8 +982,9 @@ def _gather(study, plan, cdir, gi, bi) -> dict:
         if not out:
             runs = [int(j) for j in d["runs"]]
             out["index"] = {j: k for k, j in enumerate(runs)}
-            out["linear"] = [{"stable": bool(d["lin_stable"][k]), "spectral_radius": float(d["lin_rho"][k]),
-                              "growth_per_s": float(d["lin_growth"][k])} for k in range(len(runs))]
+            lin = load_chunk(cdir / _linear_name(gi, bi), study.hash)
+            out["linear"] = [{"stable": bool(lin["lin_stable"][k]), "spectral_radius": float(lin["lin_rho"][k]),
+                              "growth_per_s": float(lin["lin_growth"][k])} for k in range(len(runs))]
             for f in _GATHER_FIELDS + _WELCH_GATHER:
                 if f not in d:
                     continue
@@ -982,6 +1004,20 @@ def _welch_omega(study: Study, cfg: SimConfig):
     return None if study.welch is None else kernel_welch(study.welch, cfg, study.band).omega(cfg.dt)
 
 
+def _linear_name(gi: int, bi: int) -> str:
+    return f"g{gi:02d}-b{bi:04d}-linear.npz"
+
+
+def _save_linear(study: Study, path: Path, mds):
+    """The linear verdict (SPEC 8a) of each model of a block, in the store."""
+    from ..estimate.stability import linear_verdict
+
+    lins = [linear_verdict(md) for md in mds]
+    save_chunk(path, {"lin_stable": np.array([v["stable"] for v in lins]),
+                      "lin_rho": np.array([v["spectral_radius"] for v in lins]),
+                      "lin_growth": np.array([v["growth_per_s"] for v in lins])}, study_hash=study.hash, runs=[])
+
+
 def _cellp(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -990,7 +1026,7 @@ def _cellp(v) -> str:
     return str(v)
 
 
-def _write_outputs(study: Study, plan: _Plan, out: Path):
+def _write_outputs(study: Study, plan: _Plan, out: Path, kept=None):
     from ..estimate.hqsf import ensemble_hqsf, per_record_hqsf
     from ..estimate.summary import summarize
 
@@ -1011,7 +1047,7 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
         if key not in cache:
             for k in [k for k in cache if k not in nominal_blocks]:
                 del cache[k]
-            cache[key] = _gather(study, plan, cdir, *key)
+            cache[key] = _gather(study, plan, cdir, *key, kept=kept)
         bd = cache[key]
         return bd, bd["index"][j]
 

@@ -37,7 +37,8 @@ COLUMNS = ("config,motion,dvar_pos,dvar_rate,ts,del_m,del_v,status,metric,metric
 
 def table3_study(seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", chunk: int | None = None,
                  duration: float | None = None, seed0: int = 0, overrides: dict | None = None,
-                 welch_segment: float | None = None, window: str | None = None, pairing: str | None = None):
+                 welch_segment: float | None = None, window: str | None = None, pairing: str | None = None,
+                 metric_paper: bool = True):
     """The built-in Table 3 study with the given seeds, run and estimator settings
     (``welch_segment``, ``window``, ``pairing``: ``metric_paper``'s [R] options)."""
     if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 2:
@@ -49,6 +50,8 @@ def table3_study(seeds: int = DEFAULT_SEEDS, *, dtype: str = "float64", chunk: i
     raw["base"] = base
     raw["seeds"] = {"count": int(seeds), "start": int(seed0)}
     raw["run"] = {"dtype": dtype, **({} if chunk is None else {"seeds_per_chunk": int(chunk)})}
+    if not metric_paper:
+        raw.setdefault("outputs", {})["metric_paper"] = False
     for k, v in (("welch_segment", welch_segment), ("window", window), ("pairing", pairing)):
         if v is not None:
             raw.setdefault("outputs", {})[k] = v
