@@ -93,7 +93,6 @@ def cmd_simulate(args) -> int:
     ``table3.csv`` (against its nominal on the same seeds and the independent nominal
     ensemble, as a study would), written to ``summary.json`` (and ``records.npz``)."""
     from dataclasses import replace
-    from pathlib import Path
 
     import numpy as np
 
@@ -160,8 +159,6 @@ def cmd_simulate(args) -> int:
     return 0
 
 def cmd_reproduce(args) -> int:
-    from pathlib import Path
-
     from .studies.engine import memory_note
     from .studies.table3 import format_table3, nominal_records, reproduce, table3_study, write_nominal_records
 

@@ -369,6 +369,15 @@ def same_layout_fields(cfg: SimConfig) -> tuple:
     return (cfg.model_key(), cfg.cues, cfg.ts, cfg.clip, cfg.bound)
 
 
+def check_same_layout(configs, what: str = "configuration") -> None:
+    """ValueError unless every configuration shares :func:`same_layout_fields` with the first."""
+    c0 = configs[0]
+    for c in configs[1:]:
+        if same_layout_fields(c) != same_layout_fields(c0):
+            raise ValueError(f"{what} {c.name!r} differs from {c0.name!r} in model switches, dt, duration, ts, "
+                             f"cues, clip or bound; run them separately")
+
+
 class Problem(NamedTuple):
     """Everything the kernel needs for configurations run together, built once
     (:func:`prepare`): plain numpy arrays, no jax."""
@@ -385,10 +394,7 @@ def prepare(configs, *, commands: Commands | None = None) -> Problem:
     compute their shared commands (default :func:`commands_for` the first)."""
     configs = tuple(configs)
     c0 = configs[0]
-    for c in configs[1:]:
-        if same_layout_fields(c) != same_layout_fields(c0):
-            raise ValueError(f"configuration {c.name!r} differs from {c0.name!r} in model switches, dt, duration, ts, "
-                             f"cues, clip or bound; run them separately")
+    check_same_layout(configs)
     models = tuple(build_discrete(c) for c in configs)
     lay, sys = stack_systems(list(models))
     cmds = commands if commands is not None else commands_for(c0)

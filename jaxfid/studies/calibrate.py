@@ -34,8 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .remnant import (SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask, _psd_db_fn,
-                      check_positive)
+from .remnant import SEED_OFFSET_CALIBRATION, RemnantModel, _psd_db_fn, check_positive
 
 __all__ = [
     "Reference", "SHIPPED", "DATA_DIR", "read_reference", "write_reference", "resolve_reference",

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import BAND, METRIC_OMEGA, SimConfig, WelchOptions, whole_steps
-from ..discrete import OUT_SIGNALS, cue_record_signals, prepare, same_layout_fields
+from ..discrete import OUT_SIGNALS, check_same_layout, cue_record_signals, prepare
 from ..kernel.rollout import N_SEGMENTS, Reductions, WelchSpec, kernel_static, rollout, seed_keys, shared_inputs, welch_spec
 from ..kernel.sharding import default_tile, put_seeds, seed_mesh, to_host
 from ..model.inverse import Commands
@@ -253,10 +253,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     """
     configs = list(configs)
     c0 = configs[0]
-    for c in configs[1:]:
-        if same_layout_fields(c) != same_layout_fields(c0):
-            raise ValueError(f"simulate: configuration {c.name!r} differs from {c0.name!r} in model switches, dt, "
-                             f"duration, ts, cues, clip or bound; run them separately")
+    check_same_layout(configs, "simulate: configuration")
     if isinstance(seeds, (list, tuple)) and len(seeds) and np.ndim(seeds[0]) == 1:
         seed_sets = [np.asarray(x, dtype=np.int64) for x in seeds]
         if len(seed_sets) != len(configs) or len({x.size for x in seed_sets}) != 1:
