@@ -119,6 +119,10 @@ def cmd_simulate(args) -> int:
 
     check_memory(memory_estimate(3, seeds.size, cfg.steps, records=args.records, dtype=args.dtype)["total_bytes"],
                  max_memory_mb=args.max_memory, what=f"simulate {cfg.name!r}")
+    from .studies.engine import memory_note
+
+    print(memory_note(3, seeds.size, cfg.steps, dtype=args.dtype, records=args.records) +
+          " (the configuration, its nominal on the same seeds, the independent nominal)", flush=True)
     s, r = evaluate(cfg, seeds, dtype=args.dtype, records=args.records, progress=_progress(cfg.name))
     sv = simulated_verdict(r.alive[0], r.env[0], cfg)
     ok = r.alive[0] & ~sv["diverged"]

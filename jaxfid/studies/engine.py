@@ -380,12 +380,29 @@ def auto_chunk(n_cfg: int, n_seeds: int, steps: int, *, records: bool = False, d
     return int(min(n_seeds, c))
 
 
+#: trajectory-steps per second per core used for the time estimate printed before a job
+#: (float64, configuration 1 at 1024 seeds: 1.89e7 on two cores of this project's VM,
+#: benchmarks/README.md); a rough guide, not a promise
+STEPS_PER_S_PER_CORE = 0.9e7
+
+
+def time_estimate_s(n_cfg: int, n_seeds: int, steps: int, *, devices: int | None = None) -> float:
+    """Seconds a job of ``n_cfg`` x ``n_seeds`` runs of ``steps`` steps takes at
+    :data:`STEPS_PER_S_PER_CORE` on ``devices`` cores (default: the local devices), plus
+    about 3 s of compilation."""
+    import os
+
+    n = devices or min(os.cpu_count() or 1, len(jax.local_devices()))
+    return 3.0 + n_cfg * n_seeds * steps / (STEPS_PER_S_PER_CORE * max(1, n))
+
+
 def memory_note(n_cfg: int, n_seeds: int, steps: int, *, dtype: str = "float64", chunk: int | None = None,
                 records: bool = False) -> str:
-    """One line with :func:`memory_estimate` for a job, printed before it starts."""
+    """One line with :func:`memory_estimate` and :func:`time_estimate_s` for a job,
+    printed before it starts."""
     chunk = chunk or auto_chunk(n_cfg, n_seeds, steps, records=records, dtype=dtype)
     m = memory_estimate(n_cfg, n_seeds, steps, chunk=chunk, records=records, dtype=dtype)
     mb = lambda b: f"{b / 2**20:.0f} MB"
     return (f"memory estimate: {mb(m['total_bytes'])} = results {mb(m['result_bytes'])} ({n_cfg} configurations x "
             f"{n_seeds} seeds, {dtype}, DFTs kept as {m['dft_store']}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds), "
-            f"plus about 0.5 GB for Python and JAX")
+            f"plus about 0.5 GB for Python and JAX; time estimate: about {time_estimate_s(n_cfg, n_seeds, steps):.0f} s")
