@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import BAND, METRIC_OMEGA, SimConfig, WelchOptions, whole_steps
-from ..discrete import OUT_SIGNALS, check_same_layout, cue_record_signals, prepare
+from ..discrete import OUT_SIGNALS, check_same_layout, commands_for, cue_record_signals, prepare
 from ..kernel.rollout import N_SEGMENTS, Reductions, WelchSpec, kernel_static, rollout, seed_keys, shared_inputs, welch_spec
 from ..kernel.sharding import default_tile, put_seeds, seed_mesh, to_host
 from ..model.inverse import Commands
@@ -298,7 +298,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     timing = execute(chunks, dtype=dtype, records=records, omega=omega, done=done, commands=commands, devices=devices,
                      welch=wopts)
     cat = {f: np.concatenate(v, axis=1) for f, v in rest.items()}
-    cmds = commands if commands is not None else prepare_commands(c0)
+    cmds = commands if commands is not None else commands_for(c0)
     steps = cmds.time.size
     rec = None
     if records:
@@ -319,12 +319,6 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     return RolloutResult(
         configs, seeds, np.asarray(omega), C, U, np.sqrt(cat["sse"] / steps), cat["maxerr"], cat["peak"], cat["env"],
         cat["alive"], cat["diverge_step"], rec, models, cmds, timing, wcu, wcc, wom, wopts)
-
-
-def prepare_commands(cfg: SimConfig) -> Commands:
-    from ..discrete import commands_for
-
-    return commands_for(cfg)
 
 
 #: memory the chunking keeps a run's working set under: the outputs of the chunk computing,

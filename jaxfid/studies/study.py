@@ -85,8 +85,6 @@ NOMINAL_B_OFFSET = 10**6
 MAX_SEED = NOMINAL_B_OFFSET
 #: seconds the processes of a multi-process study wait for each other at the barrier
 BARRIER_TIMEOUT_S = 3600
-#: a study whose estimate is below this keeps its computed chunks in memory for its outputs
-KEEP_IN_MEMORY_BYTES = 1 << 30
 
 #: Fields of SimConfig that describe the *simulator* (Table 3's columns and the motion
 #: filters); the nominal reference keeps its own values of these and takes every other
@@ -860,7 +858,7 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     check_memory(study_memory_bytes(study), max_memory_mb=max_memory_mb, what=f"study {study.name!r}")
     pi, pc = _processes()
     if pi == 0:
-        cdir = prepare_folder(study, out, force=force)
+        prepare_folder(study, out, force=force)
     _barrier("study-folder", barrier_timeout_s)
     cdir = out / "chunks"
     if pi != 0 and _read_hash(out / "study.toml") != study.hash:
@@ -880,11 +878,6 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     if progress and skipped:
         progress(skipped, total)
     by_name = {ch.fname: ch for ch in todo}
-    # the chunks computed here stay in memory for the outputs when the whole study fits
-    # (KEEP_IN_MEMORY_BYTES); others are read back from the store
-    kept = {}
-    keep_in_memory = pc == 1 and study_memory_bytes(study) <= KEEP_IN_MEMORY_BYTES
-
     models = {}  # (group, block) -> the block's discrete models, for the linear verdicts after the run
 
     def save(chunk, arrays, prob):
@@ -893,8 +886,6 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
         a = {f: v[:n] for f, v in arrays.items()}
         models.setdefault((ch.group, ch.block), prob.models[:n])
         save_chunk(cdir / ch.fname, a, study_hash=study.hash, runs=ch.runs[:n])
-        if keep_in_memory:  # what the outputs read back: no second trip through the disk
-            kept[ch.fname] = {**a, "runs": np.asarray(ch.runs[:n])}
 
     def done(chunk, arrays, prob):
         nonlocal traj_left
@@ -932,7 +923,7 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
                 from ..discrete import build_discrete
 
                 _save_linear(study, cdir / _linear_name(gi, bi), [build_discrete(plan.runs[j].cfg) for j in b])
-    paths, rows, summaries, extra = _write_outputs(study, plan, out, kept=kept)
+    paths, rows, summaries, extra = _write_outputs(study, plan, out)
     timing["wall_s"] = time.perf_counter() - t0
     doc = {"versions": versions(), "study_hash": study.hash, "last_run": timing}
     p_v = out / "versions.json"
@@ -957,7 +948,7 @@ class _Arrays:
         self.models = None
 
 
-def _gather(study, plan, cdir, gi, bi, kept=None) -> dict:
+def _gather(study, plan, cdir, gi, bi) -> dict:
     """One block's runs over all seeds: ``{"index": {run: row}, "linear": [...], field:
     array (runs, seeds, ...)}``, filled chunk by chunk (one chunk in memory at a time, no
     concatenated copies); the DFTs in :func:`jaxfid.studies.engine.dft_store_dtype` of the
@@ -970,7 +961,7 @@ def _gather(study, plan, cdir, gi, bi, kept=None) -> dict:
     steps = plan.runs[chs[0].runs[0]].cfg.steps
     out = {}
     for c in chs:
-        d = dict(kept.pop(c.fname)) if kept and c.fname in kept else load_chunk(cdir / c.fname, study.hash)
+        d = load_chunk(cdir / c.fname, study.hash)
         if d is None:
             raise ValueError(f"{cdir / c.fname}: chunk missing or unreadable; rerun the study")
         dc = dft_view(d.pop("dft"))
@@ -1026,7 +1017,7 @@ def _cellp(v) -> str:
     return str(v)
 
 
-def _write_outputs(study: Study, plan: _Plan, out: Path, kept=None):
+def _write_outputs(study: Study, plan: _Plan, out: Path):
     from ..estimate.hqsf import ensemble_hqsf, per_record_hqsf
     from ..estimate.summary import summarize
 
@@ -1047,7 +1038,7 @@ def _write_outputs(study: Study, plan: _Plan, out: Path, kept=None):
         if key not in cache:
             for k in [k for k in cache if k not in nominal_blocks]:
                 del cache[k]
-            cache[key] = _gather(study, plan, cdir, *key, kept=kept)
+            cache[key] = _gather(study, plan, cdir, *key)
         bd = cache[key]
         return bd, bd["index"][j]
 
