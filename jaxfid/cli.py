@@ -73,7 +73,8 @@ def _progress(label, unit="seeds"):
         el = time.perf_counter() - t0
         rate = done / el if el > 0 else 0.0
         left = (total - done) / rate if rate > 0 else float("nan")
-        print(f"  {label}: {done}/{total} {unit}, {el:.1f} s elapsed, ~{left:.0f} s left", file=sys.stderr, flush=True)
+        d = f"{done}" if float(done).is_integer() else f"{done:.1f}"  # fractional inside a long chunk
+        print(f"  {label}: {d}/{total} {unit}, {el:.1f} s elapsed, ~{left:.0f} s left", file=sys.stderr, flush=True)
 
     return cb
 

@@ -63,7 +63,8 @@ from ..task.inverse import Commands
 from ..model.visual_cue import clip_variance, noise_key
 
 __all__ = ["Reductions", "SharedInputs", "KernelStatic", "kernel_static", "shared_inputs", "rollout", "N_SEGMENTS",
-           "seed_keys", "step_block", "delay_groups", "dft_basis", "WelchSpec", "welch_spec", "welch_window"]
+           "seed_keys", "step_block", "delay_groups", "dft_basis", "WelchSpec", "welch_spec", "welch_window",
+           "block_progress", "progress_ticks"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 
@@ -598,6 +599,53 @@ class KernelStatic:
     mesh: object = None
     cue_records: bool = False
     welch: WelchSpec | None = None
+    #: report each finished DFT block to the host (:func:`block_progress`; issue 14 item 2):
+    #: for runs so long that one chunk takes minutes.  It adds a host callback per DFT
+    #: block and changes no number (tests/test_progress.py)
+    progress: bool = False
+
+
+#: the host function that receives the DFT blocks' ticks (:func:`block_progress`)
+_BLOCK_TICK = {"fn": None}
+
+
+def _block_tick(ib):
+    fn = _BLOCK_TICK["fn"]
+    if fn is not None:
+        fn(int(ib))
+
+
+class block_progress:
+    """``with block_progress(fn): ...``: while inside, every DFT block that a rollout
+    compiled with ``KernelStatic.progress`` finishes calls ``fn(block_index)`` on the
+    host (:func:`progress_ticks` times per rollout); outside, the ticks are dropped."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __enter__(self):
+        self._prev = _BLOCK_TICK["fn"]
+        _BLOCK_TICK["fn"] = self.fn
+        return self
+
+    def __exit__(self, *exc):
+        _BLOCK_TICK["fn"] = self._prev
+        return False
+
+
+def progress_ticks(static: "KernelStatic", n_cfg: int, n_seeds: int, steps: int) -> int:
+    """How many ticks one rollout of ``n_cfg`` configurations x ``n_seeds`` (padded) seeds
+    of ``steps`` steps sends with ``static.progress``: one per DFT block and device, times
+    the (configuration, seed tile) items run one after another with a tile (without one
+    the configurations are vmapped, and a vmapped callback whose operand, the block index,
+    is not batched runs once for all of them)."""
+    N = static.lay.period
+    nblk, _ = _dft_blocks(-(-steps // N), N)
+    ndev = 1 if static.mesh is None else static.mesh.size
+    per_dev = n_seeds // ndev
+    if static.tile is None or static.tile >= per_dev:
+        return nblk * ndev
+    return nblk * ndev * n_cfg * (per_dev // static.tile)
 
 
 def _cue_record_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -637,7 +685,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     the results are returned seeds-major.
     """
     lay, omega, dt, bound, kappa, clip, records, block = st.lay, st.omega, st.dt, st.bound, st.kappa, st.clip, st.records, st.block
-    wsp = st.welch
+    wsp, report = st.welch, st.progress
     groups = st.groups or tuple((i, i + 1) for i in range(lay.n_wf + lay.n_rf))
     dtype = sys.M.dtype
     n, nwf, nrf, nh, N, no = lay.n, lay.n_wf, lay.n_rf, lay.n_hold, lay.period, lay.n_out
@@ -831,6 +879,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
                 Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + Y[1 + j], bq[j], 0)
             wz = (Zr + Y[0], Zb)
         c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wz)
+        if report:  # a tick per DFT block (a host callback: an effect, never optimised away)
+            jax.debug.callback(_block_tick, ib)
         return c, rec
 
     z = lambda *s: jnp.zeros(s, dtype)
@@ -940,7 +990,7 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
                   records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False,
-                  welch: WelchSpec | None = None) -> KernelStatic:
+                  welch: WelchSpec | None = None, progress: bool = False) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
     if cue_records and not records:
@@ -950,4 +1000,4 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh, cue_records=bool(cue_records), welch=welch)
+                        mesh=mesh, cue_records=bool(cue_records), welch=welch, progress=bool(progress))

@@ -25,7 +25,8 @@ import numpy as np
 
 from ..config import BAND, METRIC_OMEGA, SimConfig, WelchOptions, whole_steps
 from ..discrete import OUT_SIGNALS, check_same_layout, commands_for, cue_record_signals, prepare
-from ..kernel.rollout import N_SEGMENTS, Reductions, WelchSpec, kernel_static, rollout, seed_keys, shared_inputs, welch_spec
+from ..kernel.rollout import (N_SEGMENTS, Reductions, WelchSpec, block_progress, kernel_static, progress_ticks, rollout,
+                              seed_keys, shared_inputs, welch_spec)
 from ..kernel.sharding import default_tile, put_replicated, put_seeds, seed_mesh, to_host
 from ..task.inverse import Commands
 from ..runtime import compile_seconds, ensure_configured, require_x64
@@ -33,11 +34,16 @@ from ..runtime import compile_seconds, ensure_configured, require_x64
 __all__ = ["Chunk", "execute", "simulate", "RolloutResult", "seed_layout", "SEED_ALIGN", "memory_estimate",
            "auto_chunk", "memory_note", "dft_store_dtype", "CHUNK_BUDGET_BYTES", "DFT_STORE_BUDGET_BYTES",
            "REDUCTION_FIELDS", "WELCH_FIELDS", "welch_options", "kernel_welch", "COMMAND_BYTES_PER_STEP",
-           "INPUT_VALUES_PER_STEP", "WELCH_HOP_STEPS", "default_chunk", "CHUNK_TARGET_S"]
+           "INPUT_VALUES_PER_STEP", "WELCH_HOP_STEPS", "default_chunk", "CHUNK_TARGET_S", "IN_CHUNK_PROGRESS_S",
+           "IN_CHUNK_REPORT_S"]
 
 #: seeds per device and per tile are padded to a multiple of this (the seed axis is the
 #: vector axis inside the rollout: 63 seeds ran 11% slower than 64, benchmarks/README.md)
 SEED_ALIGN = 8
+#: [R] a chunk estimated (:func:`time_estimate_s`) to take longer than this reports its
+#: progress from inside (``execute(within=)``), every :data:`IN_CHUNK_REPORT_S` seconds
+IN_CHUNK_PROGRESS_S = 20.0
+IN_CHUNK_REPORT_S = 5.0
 #: what a finished chunk holds, per configuration and seed (``dft`` as [Re, Im] pairs)
 REDUCTION_FIELDS = Reductions._fields
 #: the fields that exist only in runs with the Welch spectra on (``execute(welch=)``)
@@ -103,7 +109,8 @@ def _check_dtype(dtype: str):
 
 def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=None,
             load: Callable | None = None, save: Callable | None = None, done: Callable | None = None,
-            commands: Commands | None = None, devices: int | None = None, welch=None) -> dict:
+            commands: Commands | None = None, devices: int | None = None, welch=None,
+            within: Callable | None = None, in_chunk: bool | None = None) -> dict:
     """Run ``chunks`` (:class:`Chunk`) through the kernel.
 
     Parameters
@@ -136,6 +143,20 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=None
     n_cached = 0
     prepared = {}  # configurations tuple -> (Problem, jax system, inputs, static)
     pending = None  # the chunk in flight: its host work is done while the next one computes
+    inflight = []  # [chunk, ticks expected, ticks seen] of the dispatched rollouts that report progress, oldest first
+    last = [0.0]
+
+    def tick(_ib):
+        if not inflight:
+            return
+        e = inflight[0]
+        e[2] += 1
+        now = _time.perf_counter()
+        if e[2] >= e[1]:
+            inflight.pop(0)
+        elif now - last[0] >= IN_CHUNK_REPORT_S:
+            last[0] = now
+            within(e[0], e[2] / e[1])
 
     def problem_for(configs):
         nonlocal t_build
@@ -163,41 +184,46 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=None
         if done is not None:
             done(ch, arrays, prob)
 
-    for ch in chunks:
-        if load is not None and ch.name is not None:
-            got = load(ch)
-            if got is not None:
-                if pending:
-                    finish(*pending)
-                    pending = None
-                n_cached += 1
-                if done is not None:
-                    done(ch, got, None)
-                continue
-        configs = tuple(ch.configs)
-        prob, sys, inp = problem_for(configs)
-        sc = np.asarray(ch.seeds, dtype=np.int64)
-        nc = sc.shape[1]
-        tile, n_pad = seed_layout(nc, ndev)
-        if n_pad > nc:  # padded with copies of the last seed, dropped in finish
-            sc = np.concatenate([sc, np.repeat(sc[:, -1:], n_pad - nc, axis=1)], axis=1)
-        uniq, sets = np.unique(sc, axis=0, return_inverse=True)  # configurations sharing seeds share their noise
-        keys = put_seeds(np.stack([np.asarray(seed_keys(s, prob.layout.hold_channels)) for s in uniq]), mesh)
-        c0 = configs[0]
-        from ..estimate.metric import metric_grid
-        om_task, band_task = metric_grid(c0.task_model())  # the task's metric grid (the paper's METRIC_OMEGA)
-        st = kernel_static(prob.layout, prob.system, omega=om_task if omega is None else omega, dt=c0.dt,
-                           bound=c0.bound, clip=c0.clip, records=records, cue_records=records, tile=tile, mesh=mesh,
-                           welch=kernel_welch(wopts, c0, band_task))
-        t1 = _time.perf_counter()
-        red, outs = rollout(st, sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32))  # dispatched
-        t_run += _time.perf_counter() - t1
+    with block_progress(tick):  # the ticks arrive while the rollouts run, after their dispatch
+        for ch in chunks:
+            if load is not None and ch.name is not None:
+                got = load(ch)
+                if got is not None:
+                    if pending:
+                        finish(*pending)
+                        pending = None
+                    n_cached += 1
+                    if done is not None:
+                        done(ch, got, None)
+                    continue
+            configs = tuple(ch.configs)
+            prob, sys, inp = problem_for(configs)
+            sc = np.asarray(ch.seeds, dtype=np.int64)
+            nc = sc.shape[1]
+            tile, n_pad = seed_layout(nc, ndev)
+            if n_pad > nc:  # padded with copies of the last seed, dropped in finish
+                sc = np.concatenate([sc, np.repeat(sc[:, -1:], n_pad - nc, axis=1)], axis=1)
+            uniq, sets = np.unique(sc, axis=0, return_inverse=True)  # configurations sharing seeds share their noise
+            keys = put_seeds(np.stack([np.asarray(seed_keys(s, prob.layout.hold_channels)) for s in uniq]), mesh)
+            c0 = configs[0]
+            from ..estimate.metric import metric_grid
+            om_task, band_task = metric_grid(c0.task_model())  # the task's metric grid (the paper's METRIC_OMEGA)
+            report = within is not None and (in_chunk if in_chunk is not None else
+                                              time_estimate_s(len(configs), n_pad, c0.steps, devices=ndev) > IN_CHUNK_PROGRESS_S)
+            st = kernel_static(prob.layout, prob.system, omega=om_task if omega is None else omega, dt=c0.dt,
+                               bound=c0.bound, clip=c0.clip, records=records, cue_records=records, tile=tile, mesh=mesh,
+                               welch=kernel_welch(wopts, c0, band_task), progress=report)
+            if report:
+                inflight.append([ch, progress_ticks(st, len(configs), n_pad, c0.steps), 0])
+            t1 = _time.perf_counter()
+            red, outs = rollout(st, sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32))  # dispatched
+            t_run += _time.perf_counter() - t1
+            if pending:
+                finish(*pending)
+            pending = (ch, nc, prob, red, outs)
+            del red, outs
         if pending:
             finish(*pending)
-        pending = (ch, nc, prob, red, outs)
-        del red, outs
-    if pending:
-        finish(*pending)
     return {"build_s": t_build, "run_s": t_run, "compile_s": compile_seconds() - c_compile, "chunks_cached": n_cached,
             "devices": int(ndev)}
 
@@ -236,7 +262,8 @@ def dft_view(d: np.ndarray) -> np.ndarray:
 
 def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
              chunk: int | None = None, omega=None, progress=None, commands: Commands | None = None,
-             dft_store: str | None = None, devices: int | None = None, welch=None) -> RolloutResult:
+             dft_store: str | None = None, devices: int | None = None, welch=None,
+             in_chunk: bool | None = None) -> RolloutResult:
     """Simulate configurations of one layout (same model switches, dt, duration, ts, cues,
     clip, bound) for ``seeds``, in memory.
 
@@ -245,7 +272,8 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     configuration with its own seeds).  Seeds run in chunks of ``chunk`` (default:
     :func:`default_chunk`: the memory budget, and about 15 s of work at most); results are
     identical for any chunking because noise depends only on (seed, channel, hold).
-    ``progress(done, total)`` is called after each chunk.
+    ``progress(done, total)`` is called after each chunk, and inside a long one
+    (``execute``'s ``within``, ``in_chunk``) with a fractional ``done``.
 
     ``dft_store``: the complex type the per-seed DFTs ``C``, ``U`` are kept in once a chunk
     is done ('complex128' or 'complex64'; default :func:`dft_store_dtype`: complex128 for
@@ -307,8 +335,14 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         if progress:
             progress(i1, n_seeds)
 
+    sizes = {id(ch): (i0, ch.seeds.shape[1]) for i0, ch in zip(i0s, chunks)}
+
+    def within(ch, frac):
+        i0, nb = sizes[id(ch)]
+        progress(i0 + frac * nb, n_seeds)
+
     timing = execute(chunks, dtype=dtype, records=records, omega=omega, done=done, commands=commands, devices=devices,
-                     welch=wopts)
+                     welch=wopts, within=within if progress else None, in_chunk=in_chunk)
     cat = {f: np.concatenate(v, axis=1) for f, v in rest.items()}
     cmds = commands if commands is not None else commands_for(c0)
     steps = cmds.time.size

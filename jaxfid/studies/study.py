@@ -935,8 +935,14 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
     chunks = [Chunk(tuple(plan.runs[j].cfg for j in ch.runs),
                     np.stack([study.seeds[ch.s0:ch.s1] + plan.runs[j].seed_offset for j in ch.runs]), ch.fname)
               for ch in todo]
+    def within(chunk, frac):  # inside a long chunk (a very long run): the fraction of its DFT blocks done
+        say(f"  chunk {state['done'] + 1}/{total if pc == 1 else len(mine)}: {100 * frac:.0f}% of its run, "
+            f"{_fmt_s(time.perf_counter() - t0)} elapsed")
+        if progress:
+            progress(state["done"] + frac, total)
+
     timing_engine = execute(chunks, dtype=study.dtype, save=save, done=done, devices=devices,
-                            welch=study.welch) if chunks else {}
+                            welch=study.welch, within=within if (progress or log) else None) if chunks else {}
     # the linear verdicts once per block, after the runs (computed while a chunk runs they would
     # compete with it for the cores)
     for (gi, bi), mds in models.items():
