@@ -41,10 +41,12 @@ def test_cpu_codegen_flags_change_no_number(tmp_path):
     emitters, in a fresh interpreter with ``JAXFID_XLA_FLAGS=0`` (checked there to have
     added nothing), give the same results bit for bit (reference: that run)."""
     did = runtime.configured() or {}
-    if not set(runtime.CPU_XLA_FLAGS) <= set(did.get("xla_flags_added", ())):
-        pytest.skip("the flags were not added in this process (XLA_FLAGS already chose them, or jax started "
+    in_env = all(f in os.environ.get("XLA_FLAGS", "").split() for f in runtime.CPU_XLA_FLAGS)
+    # added here, or inherited from the process that started this one (pytest-xdist's workers)
+    if not (set(runtime.CPU_XLA_FLAGS) <= set(did.get("xla_flags_added", ())) or in_env):
+        pytest.skip("the flags are not in effect in this process (XLA_FLAGS chose otherwise, or jax started "
                     "before configure): nothing to compare")
-    assert all(f in os.environ.get("XLA_FLAGS", "").split() for f in runtime.CPU_XLA_FLAGS)
+    assert in_env
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     env["JAXFID_XLA_FLAGS"] = "0"
