@@ -206,9 +206,10 @@ class SimConfig:
     name : str
     motion : {'perfect', 'large', 'small', 'static'}
         [P] Table 1 motion system.
-    dvar : tuple of 5 floats
+    dvar : tuple of floats
         [P] cue-noise variance per channel, order ``CHANNELS`` (phi_e, y_e, ydot_e, h_e,
         hdot_e); rate channels ydot_e, hdot_e use ``dvar_rate`` in Table 3 configs 5-6.
+        Another task: one per cue block of its file, in file order (the default: 0.1 each).
     ts : float
         [P] cue sample-and-hold period, s (0.06).
     del_m, del_v : float
@@ -295,8 +296,9 @@ class SimConfig:
         if task.motion and self.motion not in kinds:
             raise ValueError(f"motion: unknown motion kind {self.motion!r}; expected one of {kinds}")
         chans = task.cue_channels
-        if not chans and isinstance(self.dvar, tuple) and self.dvar == _DEFAULT_DVAR:
-            object.__setattr__(self, "dvar", ())  # a task without cue models: no noise channels
+        if isinstance(self.dvar, tuple) and self.dvar == _DEFAULT_DVAR and len(chans) != len(_DEFAULT_DVAR):
+            # the default for a task with another number of cue models (none: no noise channels)
+            object.__setattr__(self, "dvar", (_DEFAULT_DVAR[0],) * len(chans))
         if isinstance(self.dvar, (str, bytes)) or not hasattr(self.dvar, "__len__") or len(self.dvar) != len(chans):
             raise ValueError(f"dvar must have {len(chans)} values {chans}, got {self.dvar!r}")
         for ch, v in zip(chans, self.dvar):

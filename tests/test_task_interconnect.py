@@ -9,7 +9,9 @@ the only jaxfid code it uses is the shorthand parser :func:`jaxfid.model.notatio
 of the file becomes a named system and ``control.interconnect`` connects them by signal
 name (SPEC 4 for the structural loops):
 
-* the vehicle: ``control.ss(A, B, C, D)`` with the file's state, input and output names;
+* the vehicle: ``control.ss(A, B, C, D)`` with the file's state, input and output names,
+  or, given as transfer functions (``tf``), one ``control.ss`` block per (output, input)
+  entry and a static sum per output (the remnant tasks: one entry);
 * each seen signal ``s``: the visual delay ``del_v`` (``s`` -> ``s_v``); each motion
   channel: the motion delay ``del_m`` (``signal`` -> ``signal_m``) and the filter W(s) of
   ``[simulator.motion.<preset>]`` (-> the felt signal); every delay a diagonally balanced
@@ -21,7 +23,8 @@ name (SPEC 4 for the structural loops):
   for ``tf = (n1 s + n0) / D(s)`` on its two inputs); a structural loop ``Y_e`` (error ->
   ``ue0_<loop>``), ``tau0`` (-> ``ue_<loop>``), the junction ``u = ue - u_m - K_mdot felt``
   (-> ``u_<loop>``), ``Y_NM`` (-> ``deltaM_<loop>``), ``Y_FS`` (-> the control) and
-  ``Y_PF = K_PF`` (-> ``u_m_<loop>``);
+  ``Y_PF = K_PF`` (-> ``u_m_<loop>``), with ``K_e`` times ``Y_e`` and ``K_PF`` times the
+  shorthand ``Y_PF`` where the file gives them (the remnant tasks);
 * the forcing's externals are the inputs.
 
 The gains under test are jaxfid's (:func:`jaxfid.task.builder.solve_gains`), the kernel
@@ -165,9 +168,17 @@ def interconnection(raw: dict, gains: dict, *, preset: str | None, del_m: float 
                                  name=f"blk{len(blocks)}"))
 
     v = raw["vehicle"]
-    n, m, p = len(v["states"]), len(v["inputs"]), len(v["outputs"])
-    D = _mat(v["D"], (p, m)) if "D" in v else np.zeros((p, m))
-    add(control.ss(_mat(v["A"], (n, n)), _mat(v["B"], (n, m)), _mat(v["C"], (p, n)), D), v["inputs"], v["outputs"])
+    if "tf" in v:  # transfer functions, one per (output, input): each a block, summed per output
+        rows = [[v["tf"]]] if isinstance(v["tf"], str) else v["tf"]
+        for i, (o, row) in enumerate(zip(v["outputs"], rows)):
+            parts = [f"{o}__from_{u}" for u in v["inputs"]]
+            for u, txt, part in zip(v["inputs"], row, parts):
+                add(_tf_ss(txt), [u], [part])
+            add(control.ss([], [], [], [[1.0] * len(parts)]), parts, [o])
+    else:
+        n, m, p = len(v["states"]), len(v["inputs"]), len(v["outputs"])
+        D = _mat(v["D"], (p, m)) if "D" in v else np.zeros((p, m))
+        add(control.ss(_mat(v["A"], (n, n)), _mat(v["B"], (n, m)), _mat(v["C"], (p, n)), D), v["inputs"], v["outputs"])
     sen = raw.get("sensing", {})
     for s in sen.get("visual", {}).get("signals", []):
         add(_pade(del_v), [s], [s + "_v"])
@@ -206,7 +217,7 @@ def interconnection(raw: dict, gains: dict, *, preset: str | None, del_m: float 
                 add(control.ss(K * tf), d["inputs"], [d["output"]])
         else:  # Hess's structural model (SPEC 4)
             ue0, ue, u, dM, um = (f"{x}_{name}" for x in ("ue0", "ue", "u", "deltaM", "u_m"))
-            add(_tf_ss(d["Y_e"]), [d["error"]], [ue0])
+            add(_tf_ss(d["Y_e"], _gain_of(d["K_e"], f"{name}.K_e", gains) if "K_e" in d else 1.0), [d["error"]], [ue0])
             add(_pade(_num(d["tau0"])), [ue0], [ue])
             felt, kmd = d.get("felt"), _num(d.get("K_mdot", 0.0))
             if felt is None:
@@ -215,7 +226,7 @@ def interconnection(raw: dict, gains: dict, *, preset: str | None, del_m: float 
                 add(control.ss([], [], [], [[1.0, -1.0, -kmd]]), [ue, um, felt], [u])
             add(_tf_ss(d["Y_NM"]), [u], [dM])
             add(_tf_ss(d["Y_FS"]), [dM], [d["control"]])
-            add(control.ss([], [], [], [[_gain_of(d["K_PF"], f"{name}.K_PF", gains)]]), [d["control"]], [um])
+            add(_tf_ss(d.get("Y_PF", "1"), _gain_of(d["K_PF"], f"{name}.K_PF", gains)), [d["control"]], [um])
     produced = [o for b in blocks for o in b.output_labels]
     assert len(set(produced)) == len(produced), "a signal is produced twice"
     free = sorted({i for b in blocks for i in b.input_labels} - set(produced))
@@ -241,7 +252,7 @@ def closed_loop_stable(sys) -> bool:
 def _solved(raw: dict):
     """``(loop, gain name, spec table)`` of every ``{solve = ...}`` gain of the file."""
     for name, d in raw.get("loops", {}).items():
-        for g in ("gain", "K_PF"):
+        for g in ("gain", "K_e", "K_PF"):
             if isinstance(d.get(g), dict):
                 yield name, g, d[g]
 

@@ -162,7 +162,10 @@ def build_network(task: Task, *, motion: str | None = None, del_m: float = 0.0, 
         else:
             p, sg, ax = lp.params, structural_signals(lp.name), lp.name
             k = _gain_value(task, lp, "K_PF", gains, placeholder)
-            els.append(tf_block(f"Y_e.{ax}", parse(p["Y_e"]), lp.inputs[0], sg["ue0"]))
+            ye = parse(p["Y_e"])
+            if "K_e" in lp.gains:  # Y_e times its gain K_e (the remnant task's)
+                ye = _gain_value(task, lp, "K_e", gains, placeholder) * ye
+            els.append(tf_block(f"Y_e.{ax}", ye, lp.inputs[0], sg["ue0"]))
             els.append(Delay(f"tau0.{ax}", p["tau0"], sg["ue0"], sg["ue"], "pilot"))
             if p["felt"] is not None:
                 els.append(static_block(f"junction.{ax}", [[1.0, -1.0, -p["K_mdot"]]], [sg["ue"], sg["u_m"], p["felt"]],
@@ -171,7 +174,10 @@ def build_network(task: Task, *, motion: str | None = None, del_m: float = 0.0, 
                 els.append(static_block(f"junction.{ax}", [[1.0, -1.0]], [sg["ue"], sg["u_m"]], [sg["u"]]))
             els.append(tf_block(f"Y_NM.{ax}", parse(p["Y_NM"]), sg["u"], sg["deltaM"]))
             els.append(tf_block(f"Y_FS.{ax}", parse(p["Y_FS"]), sg["deltaM"], lp.output))
-            els.append(static_block(f"Y_PF.{ax}", [[k]], [lp.output], [sg["u_m"]]))
+            if p.get("Y_PF") is None:
+                els.append(static_block(f"Y_PF.{ax}", [[k]], [lp.output], [sg["u_m"]]))
+            else:  # K_PF times a shorthand (the remnant task's K_1/(s + a), SPEC 10)
+                els.append(tf_block(f"Y_PF.{ax}", k * parse(p["Y_PF"]), lp.output, sg["u_m"]))
     return Network(els)
 
 
@@ -469,6 +475,112 @@ def _solve_one(task: Task, lp, gname: str, solved: dict) -> float:
     return float(roots[0])
 
 
+def _scaled_residual(spec: str, target: float, L_of_w, wc: float | None):
+    """A specification's residual on a common scale for a joint solve: log|L(j w)| for a
+    crossover, the phase margin in rad (at the group's crossover ``wc`` when it has one:
+    there it is a smooth function of the gains), the peak in log10 units (dB / 20)."""
+    if spec == "crossover":
+        return float(np.log(abs(L_of_w(np.array([target]))[0])))
+    if spec == "phase_margin" and wc is not None:
+        ph = np.degrees(np.angle(L_of_w(np.array([wc]))[0]))
+        return float(np.radians((180.0 + ph - target + 180.0) % 360.0 - 180.0))
+    r = _spec_residual(spec, target, L_of_w)
+    return float(np.radians(r)) if spec == "phase_margin" else float(r / 20.0)
+
+
+def _to_x(k, rng):
+    return np.log(np.abs(k))
+
+
+def _from_x(x, rng):
+    return float(np.exp(x)) if rng[0] > 0 else -float(np.exp(x))
+
+
+#: starting points per gain of a joint solve (a grid over each gain's log range)
+GROUP_STARTS = 7
+
+
+def _solve_group(task: Task, members: list, solved: dict) -> dict:
+    """Several gains solved together for their specifications (``group``): the residuals
+    of every member's specification, each on its own loop (:func:`loop_gain`, broken at
+    its ``break``), are driven to zero by ``scipy.optimize.least_squares`` over the log
+    of each gain's magnitude inside its ``range`` (trust-region reflective, from the
+    best points of a grid of ``GROUP_STARTS`` values per gain).  Among the solutions
+    (residuals below 1e-10) the one with the smallest gains (compared in the group's
+    order, by magnitude) whose every member meets its specification on the loop's actual
+    margins (a crossover is the lowest 0 dB crossing, to 1e-9 relative) and whose loops are
+    stable (Pade 6) is taken; none: a TaskError naming the group and the residuals."""
+    from ..model.loop import loop_margins
+    keys = [f"{lp.name}.{g}" for lp, g in members]
+    specs = [lp.gains[g] for lp, g in members]
+    name = specs[0].group
+    where = " and ".join(f"loops.{k}" for k in keys)
+    lo = np.array([_to_x(sp.range[0], sp.range) for sp in specs])
+    hi = np.array([_to_x(sp.range[1], sp.range) for sp in specs])
+    xlo, xhi = np.minimum(lo, hi), np.maximum(lo, hi)
+    wc_of = {}
+    for (lp, g), sp in zip(members, specs):
+        if sp.spec == "crossover":
+            wc_of.setdefault((lp.name, loop_break(task, lp.name)), sp.target)
+
+    def gains_of(x):
+        return {**solved, **{k: _from_x(xi, sp.range) for k, xi, sp in zip(keys, x, specs)}}
+
+    def res(x):
+        net = build_network(task, gains=gains_of(x), placeholder=1.0)
+        out = []
+        for (lp, g), sp in zip(members, specs):
+            wc = wc_of.get((lp.name, loop_break(task, lp.name)))
+            out.append(_scaled_residual(sp.spec, sp.target, lambda w, lp=lp: loop_gain(task, net, lp.name, w), wc))
+        return np.array(out)
+
+    def safe(x):
+        try:
+            r = res(x)
+        except (ValueError, np.linalg.LinAlgError):
+            return np.full(len(keys), np.inf)
+        return np.where(np.isfinite(r), r, np.inf)
+
+    import itertools
+    axes = [np.linspace(a, b, GROUP_STARTS) for a, b in zip(xlo, xhi)]
+    grid = [np.array(p) for p in itertools.product(*axes)]
+    norms = np.array([np.linalg.norm(safe(x)) for x in grid])
+    order = [i for i in np.argsort(norms) if np.isfinite(norms[i])]
+    sols = []
+    for i in order[:max(4, 2 * len(keys))]:
+        try:
+            r = scipy.optimize.least_squares(res, grid[i], bounds=(xlo, xhi), method="trf", xtol=1e-15, ftol=1e-15,
+                                             gtol=1e-15, max_nfev=200)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if np.all(np.abs(r.fun) < 1e-10) and not any(np.allclose(r.x, s_, rtol=0, atol=1e-7) for s_ in sols):
+            sols.append(r.x)
+    cands = []
+    for x in sols:
+        g = gains_of(x)
+        net = build_network(task, gains=g)
+        ok = True
+        for (lp, gn), sp in zip(members, specs):
+            m = loop_margins(lambda w, lp=lp: loop_gain(task, net, lp.name, w), np.logspace(-3, 3, 6001))
+            if sp.spec == "crossover":
+                ok &= m["crossover_rad_s"] is not None and abs(m["crossover_rad_s"] - sp.target) < 1e-9 * sp.target
+            elif sp.spec == "phase_margin":
+                ok &= m["phase_margin_deg"] is not None and abs(m["phase_margin_deg"] - sp.target) < 1e-6
+            ok &= closed_loop_stable(task, net, lp.name)
+        cands.append((tuple(abs(g[k]) for k in keys), ok, {k: g[k] for k in keys}))
+    for _, ok, g in sorted(cands, key=lambda c: c[0]):
+        if ok:
+            return g
+    best = order[0] if order else None
+    raise TaskError(f"{where}: no gains in their ranges {[list(sp.range) for sp in specs]} meet "
+                    f"{', '.join(f'{sp.spec} = {sp.target}' for sp in specs)} together (group {name!r}) with a stable "
+                    f"loop; " + (f"solutions found but refused (actual margins or stability): {[c[2] for c in cands]}"
+                                 if cands else f"smallest residual on the start grid {norms[best]:.3g} at "
+                                 f"{ {k: _from_x(v, sp.range) for k, v, sp in zip(keys, grid[best], specs)} }"
+                                 if best is not None else "no start point could be evaluated")
+                    + "; widen the ranges or change the targets")
+
+
 @functools.lru_cache(maxsize=32)
 def solve_gains(task: Task) -> dict:
     """``{'<loop>.<gain>': value}`` for every solved gain of ``task``, innermost loops
@@ -480,10 +592,17 @@ def solve_gains(task: Task) -> dict:
     is then unstable."""
     from .report import depth
     solved = {}
-    for lp in sorted(task.loops, key=lambda o: -depth(task, o.name)):  # innermost first
+    loops = sorted(task.loops, key=lambda o: -depth(task, o.name))  # innermost first
+    for lp in loops:
         for gname, g in lp.gains.items():
-            if g.value is None:
-                solved[f"{lp.name}.{gname}"] = _solve_one(task, lp, gname, solved)
+            key = f"{lp.name}.{gname}"
+            if g.value is not None or key in solved:
+                continue
+            if g.group is None:
+                solved[key] = _solve_one(task, lp, gname, solved)
+            else:  # the whole group at once, when its first member comes
+                members = [(o, gn) for o in loops for gn, og in o.gains.items() if og.value is None and og.group == g.group]
+                solved.update(_solve_group(task, members, solved))
     return solved
 
 

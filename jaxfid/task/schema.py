@@ -378,6 +378,55 @@ def get_path(raw: dict, path: str):
     return d
 
 
+def _tf_vehicle(v: dict):
+    """``[vehicle]`` given by transfer functions: ``tf`` one shorthand string (one input,
+    one output) or a table of rows, one per output, of one shorthand string per input
+    (``"0"`` for no path); ``inputs``, ``outputs`` name them.  Each entry must be proper.
+    Realised with python-control: each entry by :func:`control.ss` (a minimal
+    realisation), the entries side by side (:func:`control.append`) between a static
+    fan-out of the inputs and a static sum per output (:func:`control.series`); states
+    named ``x<i>``."""
+    import control
+
+    _check_keys(v, ("tf", "inputs", "outputs", "units"), "vehicle")
+    vin = _names(v, "inputs", "vehicle")
+    vout = _names(v, "outputs", "vehicle")
+    m, p = len(vin), len(vout)
+    t = v["tf"]
+    rows = [[t]] if isinstance(t, (str, int, float)) and not isinstance(t, bool) else t
+    if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
+        raise TaskError(f"vehicle.tf: expected a shorthand string or a table of rows (one per output) of shorthand "
+                        f"strings (one per input), got {t!r}")
+    if len(rows) != p or any(len(r) != m for r in rows):
+        got = f"{len(rows)} x {len(rows[0]) if rows else 0}"
+        raise TaskError(f"vehicle.tf: expected {p} x {m} transfer functions (outputs {list(vout)} x inputs "
+                        f"{list(vin)}), got {got}")
+    entries = []
+    for i, r in enumerate(rows):
+        for j, txt in enumerate(r):
+            w = "vehicle.tf" if p == m == 1 and rows is not t else f"vehicle.tf[{i}][{j}]"
+            g = _shorthand(txt, w)
+            num = np.trim_zeros(np.atleast_1d(np.asarray(g.num[0][0], float)), "f")
+            den = np.trim_zeros(np.atleast_1d(np.asarray(g.den[0][0], float)), "f")
+            if num.size > den.size:
+                raise TaskError(f"{w}: {txt!r} ({vout[i]} / {vin[j]}) is improper (numerator degree {num.size - 1} > "
+                                f"denominator degree {den.size - 1}); a vehicle must be proper")
+            entries.append(control.ss(g))
+    if len(entries) == 1:
+        sys = entries[0]
+    else:
+        fan = np.zeros((p * m, m))  # entry (i, j) reads input j
+        add = np.zeros((p, p * m))  # output i sums entries (i, .)
+        for i in range(p):
+            for j in range(m):
+                fan[i * m + j, j] = 1.0
+                add[i, i * m + j] = 1.0
+        sys = control.series(control.ss([], [], [], fan), control.append(*entries), control.ss([], [], [], add))
+    n = sys.nstates
+    return control.ss(sys.A, sys.B, sys.C, sys.D, states=[f"x{k}" for k in range(n)], inputs=list(vin),
+                      outputs=list(vout), name="vehicle")
+
+
 # -- parsing ----------------------------------------------------------------------------
 _TOP = ("task", "vehicle", "sensing", "blocks", "loops", "forcing", "metric", "simulator", "records")
 
@@ -398,16 +447,20 @@ def task_from_dict(raw: dict, *, path: str = "") -> Task:
     v = raw.get("vehicle")
     if v is None:
         raise TaskError("vehicle: missing; a task needs a vehicle model")
-    _check_keys(v, ("states", "inputs", "outputs", "A", "B", "C", "D", "units"), "vehicle")
-    states = _names(v, "states", "vehicle")
-    vin = _names(v, "inputs", "vehicle")
-    vout = _names(v, "outputs", "vehicle")
-    n, m, p = len(states), len(vin), len(vout)
-    A = _matrix(v.get("A"), "vehicle.A", (n, n))
-    B = _matrix(v.get("B"), "vehicle.B", (n, m))
-    C = _matrix(v.get("C"), "vehicle.C", (p, n))
-    D = _matrix(v.get("D", [[0.0] * m for _ in range(p)]), "vehicle.D", (p, m))
-    vehicle = control.ss(A, B, C, D, states=list(states), inputs=list(vin), outputs=list(vout), name="vehicle")
+    if "tf" in v:
+        vehicle = _tf_vehicle(v)
+        states, vin, vout = (tuple(vehicle.state_labels), tuple(vehicle.input_labels), tuple(vehicle.output_labels))
+    else:
+        _check_keys(v, ("states", "inputs", "outputs", "A", "B", "C", "D", "units"), "vehicle")
+        states = _names(v, "states", "vehicle")
+        vin = _names(v, "inputs", "vehicle")
+        vout = _names(v, "outputs", "vehicle")
+        n, m, p = len(states), len(vin), len(vout)
+        A = _matrix(v.get("A"), "vehicle.A", (n, n))
+        B = _matrix(v.get("B"), "vehicle.B", (n, m))
+        C = _matrix(v.get("C"), "vehicle.C", (p, n))
+        D = _matrix(v.get("D", [[0.0] * m for _ in range(p)]), "vehicle.D", (p, m))
+        vehicle = control.ss(A, B, C, D, states=list(states), inputs=list(vin), outputs=list(vout), name="vehicle")
     units = {}
     vu = v.get("units", {})
     _check_keys(vu, states + vin + vout, "vehicle.units")
@@ -496,12 +549,19 @@ def task_from_dict(raw: dict, *, path: str = "") -> Task:
                               {"tf": d.get("tf", "1"), "rate_form": rate_form}, gains))
         else:
             keys = ("kind", "error", "command", "control", "felt", "K_mdot", "Y_e", "Y_NM", "Y_FS", "tau0", "K_PF",
-                    "break")
+                    "break", "K_e", "Y_PF")
             _check_keys(d, keys, w)
             params = {}
             for k in ("Y_e", "Y_NM", "Y_FS"):
                 _shorthand(d.get(k), f"{w}.{k}")
                 params[k] = d[k]
+            params["Y_PF"] = d.get("Y_PF")  # None: Y_PF = K_PF (SPEC 4); else K_PF times this shorthand
+            if params["Y_PF"] is not None:
+                g = _shorthand(params["Y_PF"], f"{w}.Y_PF")
+                num = np.trim_zeros(np.atleast_1d(np.asarray(g.num[0][0], float)), "f")
+                den = np.trim_zeros(np.atleast_1d(np.asarray(g.den[0][0], float)), "f")
+                if num.size > den.size:
+                    raise TaskError(f"{w}.Y_PF: {params['Y_PF']!r} is improper; the proprioceptive feedback must be proper")
             params["tau0"] = number(d.get("tau0"), f"{w}.tau0")
             if params["tau0"] <= 0:
                 raise TaskError(f"{w}.tau0: the pilot delay must be > 0 s, got {params['tau0']}")
@@ -510,10 +570,13 @@ def task_from_dict(raw: dict, *, path: str = "") -> Task:
             if params["K_mdot"] != 0 and not isinstance(params["felt"], str):
                 raise TaskError(f"{w}.felt: a vestibular gain K_mdot needs the felt signal it acts on")
             gains = {"K_PF": _gain(d.get("K_PF"), f"{w}.K_PF", ln)}
+            if "K_e" in d:  # a gain on Y_e (the remnant task's K_e), fixed or solved
+                gains = {"K_e": _gain(d["K_e"], f"{w}.K_e", ln), **gains}
             err = _str(d, "error", w)
             loops.append(Loop(ln, kind, _str(d, "control", w), (err,), _str(d, "command", w), params, gains))
-            if gains["K_PF"].value is None and gains["K_PF"].break_at is None:
-                raise TaskError(f"{w}.K_PF.break: a solved K_PF needs the signal where its loop is broken")
+            for gn, g in gains.items():
+                if g.value is None and g.break_at is None:
+                    raise TaskError(f"{w}.{gn}.break: a solved {gn} needs the signal where its loop is broken")
 
     # forcing ----------------------------------------------------------------------------
     f = raw.get("forcing")
@@ -730,14 +793,20 @@ def _gain(v, where: str, loop: str) -> Gain:
     if not isinstance(rng, list) or len(rng) != 2:
         raise TaskError(f"{where}.range: expected [low, high], got {rng!r}")
     lo, hi = (number(x, f"{where}.range[{i}]") for i, x in enumerate(rng))
-    if not 0 < lo < hi:
-        raise TaskError(f"{where}.range: expected 0 < low < high, got {rng!r}")
+    if not (0 < lo < hi or lo < hi < 0):
+        raise TaskError(f"{where}.range: expected 0 < low < high or low < high < 0 (a gain of one sign, searched "
+                        f"on a log scale), got {rng!r}")
     if spec == "crossover" and target <= 0:
         raise TaskError(f"{where}.target: a crossover frequency must be > 0 rad/s, got {target}")
     brk = v.get("break")
     if brk is not None and not isinstance(brk, str):
         raise TaskError(f"{where}.break: expected a signal name, got {brk!r}")
-    return Gain(None, spec, target, (lo, hi), brk, v.get("group"))
+    grp = v.get("group")
+    if grp is not None and (not isinstance(grp, str) or not grp):
+        raise TaskError(f"{where}.group: expected a name (gains of one group are solved together), got {grp!r}")
+    if spec == "phase_margin" and not 0 < target < 180:
+        raise TaskError(f"{where}.target: a phase margin must be in (0, 180) deg, got {target}")
+    return Gain(None, spec, target, (lo, hi), brk, grp)
 
 
 # -- loading -----------------------------------------------------------------------------
