@@ -62,7 +62,8 @@ from ..model.notation import NotationError, parse
 __all__ = [
     "SumOfSines", "RemnantTask", "LoopMatrices", "RemnantModel", "Records", "PF_FORMS",
     "parse_plant", "solve_gains", "build", "welch", "normalized_psd", "check_integer_steps",
-    "check_positive", "SEED_OFFSET_CALIBRATION",
+    "check_positive", "SEED_OFFSET_CALIBRATION", "REMNANT_TASKS", "remnant_task_for", "remnant_configs",
+    "KernelRecords", "kernel_records", "kernel_psd_db",
 ]
 
 PF_FORMS = ("auto", "gain", "lag")
@@ -663,3 +664,99 @@ def build(task: RemnantTask | None = None, **overrides) -> RemnantModel:
     """Build a :class:`RemnantModel` from a task (or ``RemnantTask(**overrides)``)."""
     task = RemnantTask(**overrides) if task is None else (replace(task, **overrides) if overrides else task)
     return RemnantModel(task)
+
+
+# -- the remnant task through the kernel (issue 17) ------------------------------------------
+#: the built-in remnant tasks (``jaxfid/data/tasks``) by the Y_PF form their plant needs
+#: (``pf_form`` 'auto' above): K_1 for a 1/s-like plant, K_1/(s + 0.5) for a 1/s^2-like one
+REMNANT_TASKS = {"gain": "remnant_rate", "lag": "remnant_accel"}
+
+
+def remnant_task_for(plant: str) -> tuple:
+    """``(task, task_params)`` of ``jaxfid remnant --plant P``: the built-in remnant task
+    whose Y_PF form fits the plant (the 'auto' rule of :class:`RemnantTask`), its vehicle
+    replaced by ``P`` (the key path ``vehicle.tf``) unless it is the file's own."""
+    from ..task.schema import load_task
+
+    name = REMNANT_TASKS[_pf_form(RemnantTask(plant=plant), parse_plant(plant))]
+    own = load_task(name).raw["vehicle"]["tf"]
+    return name, (() if plant == own else (("vehicle.tf", plant),))
+
+
+def remnant_configs(task: str = "remnant_rate", dvars=(1.0,), *, ts: float = 0.06, dt: float = 0.005,
+                    w_f: float = visual_cue.W_F, clip: float = visual_cue.CLIP, del_v: float = 0.0,
+                    settle: float = RemnantTask.settle, nperseg: int = RemnantTask.nperseg,
+                    segments: int = RemnantTask.segments, task_params=()) -> list:
+    """The simulator configurations of a remnant study over a task: one per ``dvar``
+    (SPEC 10: ts = 0.06 s, dvar = 1.0 [P]), run from t = 0 (``lead_in = 0``: the command
+    starts with the record, as :class:`RemnantModel`'s) for ``settle`` s plus
+    ``segments`` half-overlapping Welch segments of ``nperseg`` steps."""
+    from ..config import SimConfig
+
+    steps = check_integer_steps("settle", settle, dt, minimum=0) + (int(segments) + 1) * int(nperseg) // 2
+    return [SimConfig(name=f"dvar={float(dv):g}", task=task, task_params=tuple(task_params), dvar=(float(dv),),
+                      ts=ts, dt=dt, w_f=w_f, clip=clip, del_v=del_v, lead_in=0.0, duration=round(steps * dt, 9))
+            for dv in dvars]
+
+
+class KernelRecords(NamedTuple):
+    """The cue channel's records of a remnant study from the kernel
+    (:func:`kernel_records`): ``e`` the cued (displayed) error, ``e_hat`` the cue's output,
+    each (configuration, seed, step); ``command`` the forcing (step,)."""
+
+    time: np.ndarray
+    command: np.ndarray
+    e: np.ndarray
+    e_hat: np.ndarray
+    alive: np.ndarray  # (configuration, seed)
+    configs: list
+    gains: dict
+
+    @property
+    def n_eff(self):
+        return self.e_hat - self.e
+
+
+def kernel_records(configs, seeds, *, channel: str | None = None) -> KernelRecords:
+    """Run ``configs`` (one layout: :func:`remnant_configs`) on the kernel with records
+    (:func:`jaxfid.studies.engine.simulate`) and return the cue channel's cued error and
+    cue output per step (``DiscreteSystem.Mrec``, :func:`jaxfid.discrete.cue_record_signals`).
+    ``channel``: the task's cue block (default its only one)."""
+    from ..discrete import config_gains
+    from .engine import simulate
+
+    configs = list(configs)
+    task = configs[0].task_model()
+    chans = task.cue_channels
+    if channel is None:
+        if len(chans) != 1:
+            raise ValueError(f"channel: task {task.name!r} has cue blocks {list(chans)}; name the one to analyse")
+        channel = chans[0]
+    if channel not in chans:
+        raise ValueError(f"channel: {channel!r} is not a cue block of task {task.name!r}; cue blocks: {list(chans)}")
+    res = simulate(configs, np.asarray(seeds), records=True)
+    r = res.records
+    ext = np.asarray(res.commands.as_inputs())
+    return KernelRecords(np.asarray(r["time"]), ext[:, 0] if ext.ndim == 2 else ext, r["cue:" + channel],
+                         r["cue:" + channel + "_hat"], np.asarray(res.alive), configs, config_gains(configs[0]))
+
+
+def kernel_psd_db(rec: KernelRecords, *, settle: float = RemnantTask.settle, nperseg: int = RemnantTask.nperseg):
+    """(omega rad/s, normalised n_eff PSD in dB per configuration (configuration, omega)) from
+    the kernel's records: the same estimator as :class:`RemnantModel` (:func:`normalized_psd`,
+    Welch after ``settle`` s, each seed's PSD over its mean-square displayed error, the
+    seeds averaged).  A diverged seed is refused, naming it."""
+    import jax.numpy as jnp
+
+    cfg = rec.configs[0]
+    k0 = check_integer_steps("settle", settle, cfg.dt, minimum=0)
+    peak = 1.0 + np.max(np.abs(rec.command))
+    out = []
+    for i, c in enumerate(rec.configs):
+        e, eh = rec.e[i], rec.e_hat[i]
+        ok = rec.alive[i] & np.all(np.isfinite(e), axis=-1) & (np.max(np.abs(e), axis=-1) < DIVERGENCE_FACTOR * peak)
+        if not ok.all():
+            raise ValueError(f"task {c.task!r}, {c.name}: the loop diverged for seed indices {np.nonzero(~ok)[0][:10].tolist()}")
+        omega, P = normalized_psd(jnp.asarray(e[:, k0:]), jnp.asarray((eh - e)[:, k0:]), c.dt, int(nperseg))
+        out.append(10.0 * np.log10(np.asarray(P)))
+    return np.asarray(omega), np.stack(out)

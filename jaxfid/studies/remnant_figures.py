@@ -7,6 +7,16 @@ simulated and calibrated here, drawn by :mod:`jaxfid.plots.remnant` from the fil
   (:func:`jaxfid.studies.calibrate.calibrate`, seeds disjoint from the figure's).
 * Fig. 7: the PSD for several dvar values, 1/s.
 
+Every curve and the time history are the kernel's (issue 17): the built-in tasks
+``remnant_rate`` and ``remnant_accel`` run by :func:`jaxfid.studies.engine.simulate` with
+records, the cue channel's cued error and output read from them
+(:func:`jaxfid.studies.remnant.kernel_records`), the PSD by the same normalised Welch
+estimator (:func:`jaxfid.studies.remnant.kernel_psd_db`).  Only the calibration (the fitted
+dvar) runs the differentiable scan of :class:`jaxfid.studies.remnant.RemnantModel`
+(:func:`jaxfid.studies.calibrate.calibrate`); the calibrated curve is then the kernel's at
+that dvar.  The kernel's records equal the scan's to 1e-13 and the PSDs to 3e-12 dB
+(``tests/test_remnant_task.py``, ``docs/remnant.md``).
+
 ``quick=True`` (short records, few seeds, no calibration) is for headless CI.
 """
 
@@ -17,24 +27,27 @@ import pathlib
 
 import numpy as np
 
-from .remnant import SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask
+from .remnant import (REMNANT_TASKS, SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask, kernel_psd_db,
+                      kernel_records, remnant_configs)
 from .store import write_npz, write_text
+from ..model.notation import parse
 
-__all__ = ["remnant_figure_data", "DVAR_SWEEP", "PAPER_DVAR", "PLANTS", "DATA_NPZ", "DATA_JSON"]
+__all__ = ["remnant_figure_data", "DVAR_SWEEP", "PAPER_DVAR", "PLANTS", "TASKS", "DATA_NPZ", "DATA_JSON"]
 
 DVAR_SWEEP = (0.1, 0.3, 1.0, 3.0)  #: dvar values of Fig. 7
 PAPER_DVAR = 1.0  #: [P] dvar of the paper's Figs. 4-6
 PLANTS = {"1/s": "1/(0)", "1/s^2": "1/(0)^2"}
+#: the built-in task of each plant (its vehicle is the plant)
+TASKS = {"1/s": REMNANT_TASKS["gain"], "1/s^2": REMNANT_TASKS["lag"]}
 DATA_NPZ, DATA_JSON = "remnant_figures.npz", "remnant_figures.json"
 
 
-def _models(quick: bool) -> dict:
-    kw = dict(nperseg=4096, segments=3) if quick else {}
-    return {name: RemnantModel(RemnantTask(plant=p, **kw)) for name, p in PLANTS.items()}
+def _record_settings(quick: bool) -> dict:
+    return dict(nperseg=4096, segments=3) if quick else {}
 
 
 def remnant_figure_data(out_dir, *, seeds: int = 16, quick: bool = False) -> list[pathlib.Path]:
-    """Simulate (and, unless ``quick``, calibrate) what Figs. 4-7 draw; write
+    """Simulate on the kernel (and, unless ``quick``, calibrate) what Figs. 4-7 draw; write
     ``remnant_figures.npz`` (arrays) and ``remnant_figures.json`` (settings, gains,
     calibrated dvar) into ``out_dir``; return their paths."""
     from .calibrate import SHIPPED, calibrate, resolve_reference
@@ -44,34 +57,47 @@ def remnant_figure_data(out_dir, *, seeds: int = 16, quick: bool = False) -> lis
     seeds = int(seeds)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    models = _models(quick)
+    kw = _record_settings(quick)
+    rt = RemnantTask(**kw)  # the analysis settings (settle, Welch segment) of both plants
     seed_arr = np.arange(seeds)
     refs = {name: resolve_reference(name) for name in SHIPPED}
     a, meta = {}, {"seeds": seeds, "quick": bool(quick), "paper_dvar": PAPER_DVAR, "dvar_sweep": list(DVAR_SWEEP),
-                   "references": list(refs), "plants": {}, "calibrated": {}}
-    m = models["1/s"]
-    rec = m.simulate([0], dvar=PAPER_DVAR)
-    t = rec.time
-    k = (t >= 20.0) & (t <= 26.0)
-    a["fig4_t"], a["fig4_e"] = t[k], np.asarray(rec.e)[0, k]
-    a["fig4_e_hat"], a["fig4_n_eff"] = np.asarray(rec.e_hat)[0, k], np.asarray(rec.n_eff)[0, k]
+                   "references": list(refs), "plants": {}, "calibrated": {}, "path": "kernel"}
     for rname, ref in refs.items():
         a[f"ref_{rname}_omega"], a[f"ref_{rname}_db"] = ref.omega, ref.psd_db
     for key, name in (("1s", "1/s"), ("1s2", "1/s^2")):
-        m = models[name]
-        om, db = m.psd_db(seed_arr, dvar=PAPER_DVAR)
-        a[f"psd_{key}_omega"], a[f"psd_{key}_db"] = om, db
-        ypf = m.design["Y_PF"] if m.design["pf_form"] == "lag" else f"{m.design['K_1']:.4g}"
-        meta["plants"][name] = {"K_e": float(m.design["K_e"]), "Y_PF": str(ypf), "ts": float(m.task.ts)}
-        if not quick:
+        dvars = (PAPER_DVAR,) + (tuple(d for d in DVAR_SWEEP if d != PAPER_DVAR) if name == "1/s" else ())
+        rec = kernel_records(remnant_configs(TASKS[name], dvars, **kw), seed_arr)
+        om, db = kernel_psd_db(rec, settle=rt.settle, nperseg=rt.nperseg)
+        a[f"psd_{key}_omega"], a[f"psd_{key}_db"] = om, db[0]
+        if name == "1/s":
+            t = rec.time
+            k = (t >= 20.0) & (t <= 26.0)
+            a["fig4_t"], a["fig4_e"] = t[k], rec.e[0, 0, k]
+            a["fig4_e_hat"], a["fig4_n_eff"] = rec.e_hat[0, 0, k], rec.n_eff[0, 0, k]
+            for i, dv in enumerate(DVAR_SWEEP):
+                a["fig7_omega"], a[f"fig7_db_{i}"] = om, db[dvars.index(dv)]
+        g = rec.gains
+        lp = rec.configs[0].task_model().loops[0]
+        k_pf = g[f"{lp.name}.K_PF"]
+        ypf = f"{k_pf:.4g}"
+        if lp.params.get("Y_PF"):  # K_1 Y_PF, labelled as RemnantModel's 'lag' form K_1/(s+a)
+            ypf = f"{k_pf:.6g}*{lp.params['Y_PF']}"
+            den = np.trim_zeros(np.asarray(parse(lp.params["Y_PF"]).den[0][0], float), "f")
+            if den.size == 2:
+                ypf = f"{k_pf / den[0]:.6g}/(s+{den[1] / den[0]:g})"
+        meta["plants"][name] = {"task": TASKS[name], "K_e": float(g[f"{lp.name}.K_e"]), "Y_PF": ypf,
+                                "ts": float(rec.configs[0].ts)}
+        if not quick:  # the fit runs the differentiable scan (jaxfid calibrate's); the curve is the kernel's
+            m = RemnantModel(RemnantTask(plant=PLANTS[name], **kw))
             meta["calibrated"][name] = {}
+            fits = {}
             for rname, ref in refs.items():
                 res = calibrate(m, ref, seeds=seeds, seed_start=SEED_OFFSET_CALIBRATION)
-                _, dbc = m.psd_db(seed_arr, dvar=res["dvar"])
-                a[f"psd_{key}_cal_{rname}_db"] = dbc
+                fits[rname] = res
                 meta["calibrated"][name][rname] = {"dvar": float(res["dvar"]), "loss": float(res["loss"])}
-    m = models["1/s"]
-    for i, dv in enumerate(DVAR_SWEEP):
-        om, db = m.psd_db(seed_arr, dvar=dv)
-        a["fig7_omega"], a[f"fig7_db_{i}"] = om, db
+            recc = kernel_records(remnant_configs(TASKS[name], [fits[r]["dvar"] for r in refs], **kw), seed_arr)
+            _, dbc = kernel_psd_db(recc, settle=rt.settle, nperseg=rt.nperseg)
+            for i, rname in enumerate(refs):
+                a[f"psd_{key}_cal_{rname}_db"] = dbc[i]
     return [write_npz(out / DATA_NPZ, a), write_text(out / DATA_JSON, json.dumps(meta, indent=1))]
