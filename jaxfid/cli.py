@@ -344,31 +344,48 @@ def _task_from_args(args, **extra):
 
 
 def cmd_remnant(args) -> int:
-    """``jaxfid remnant``: write DIR/remnant_psd.csv in the reference format."""
+    """``jaxfid remnant``: the remnant study over a task, run by the kernel (a built-in
+    remnant task or a task file; ``--plant`` picks the built-in one whose Y_PF form fits
+    the plant and puts the plant in it); write DIR/remnant_psd.csv in the reference format."""
     import pathlib
 
+    from .model.visual_cue import W_F
     from .studies.calibrate import seed_range, write_reference
-    from .studies.remnant import RemnantModel, check_positive
-
+    from .studies.remnant import (RemnantTask, check_positive, kernel_psd_db, kernel_records, remnant_configs,
+                                  remnant_task_for)
     from .studies.store import check_out_dir
 
     check_out_dir(args.out)
     dvar = check_positive("--dvar", args.dvar)
-    task = _task_from_args(args, dvar=dvar)
+    if args.task is None and args.plant is None:
+        raise ValueError("remnant: give --task NAME_OR_FILE (a remnant task: remnant_rate, remnant_accel) or --plant "
+                         "SHORTHAND (the built-in task that fits it, with that plant)")
+    if args.task is None:
+        task, params = remnant_task_for(args.plant)
+    else:
+        task, params = args.task, ((("vehicle.tf", args.plant),) if args.plant is not None else ())
     seeds = seed_range(args.seeds, args.seed_start)
-    model = RemnantModel(task)
-    omega, db = model.psd_db(seeds)
-    k = (omega > 0) & (omega <= task.omega_max)
+    w_f = W_F if args.w_f is None else check_positive("--w-f", args.w_f)
+    cfgs = remnant_configs(task, (dvar,), ts=args.ts, del_v=args.del_v, w_f=w_f, nperseg=args.nperseg,
+                           segments=args.segments, task_params=params)
+    rec = kernel_records(cfgs, seeds)
+    omega, db = kernel_psd_db(rec, settle=RemnantTask.settle, nperseg=args.nperseg)
+    db = db[0]
+    tm = cfgs[0].task_model()
+    plant = tm.raw["vehicle"].get("tf", "(state space)")
+    k = (omega > 0) & (omega <= RemnantTask.omega_max)
     out = pathlib.Path(args.out)
+    gains = ", ".join(f"{g} = {v:.6g}" for g, v in rec.gains.items())
     path = write_reference(
         out / "remnant_psd.csv", omega[k], db[k],
-        [f"remnant reference made by jaxfid remnant: plant {task.plant}, dvar = {dvar:g}, w_f = {task.w_f:g} rad/s, "
-         f"ts = {task.ts:g} s, tau0 = {task.tau0:g} s, K_e = {model.design['K_e']:.6g}, Y_PF = {model.design['Y_PF']}",
-         f"Welch: nperseg = {task.nperseg} steps of dt = {task.dt:g} s, {task.segments} half-overlapping segments per seed, "
-         f"{seeds.size} seeds averaged"],
+        [f"remnant reference made by jaxfid remnant: task {tm.name}, plant {plant}, dvar = {dvar:g}, "
+         f"w_f = {w_f:g} rad/s, ts = {args.ts:g} s, del_v = {args.del_v:g} s; gains {gains}; run by the kernel "
+         f"(records of cue channel {tm.cue_channels[0]!r})",
+         f"Welch: nperseg = {args.nperseg} steps of dt = {cfgs[0].dt:g} s, {args.segments} half-overlapping segments "
+         f"per seed after {RemnantTask.settle:g} s, {seeds.size} seeds averaged"],
         seeds=(int(seeds[0]), int(seeds.size)))
-    print(f"wrote {path} ({int(k.sum())} frequencies, plant {task.plant}, dvar {dvar:g}, seeds {seeds[0]}..{seeds[-1]}; "
-          f"K_e = {model.design['K_e']:.5g}, Y_PF = {model.design['Y_PF']})")
+    print(f"wrote {path} ({int(k.sum())} frequencies, task {tm.name}, plant {plant}, dvar {dvar:g}, "
+          f"seeds {seeds[0]}..{seeds[-1]}; {gains})")
     return 0
 
 
@@ -455,10 +472,11 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
     """--help shows every default."""
 
 
-def _remnant_common(p):
+def _remnant_common(p, plant_required: bool = True):
     from .studies.remnant import RemnantTask
 
-    p.add_argument("--plant", required=True, help="controlled element, e.g. '1/(0)', '1/(0)^2' or '1/s^2'")
+    p.add_argument("--plant", required=plant_required, default=None,
+                   help="controlled element, e.g. '1/(0)', '1/(0)^2' or '1/s^2'")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--nperseg", type=int, default=RemnantTask.nperseg, help="Welch segment in steps of dt [R]")
     p.add_argument("--segments", type=int, default=RemnantTask.segments,
@@ -571,9 +589,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--w-f", type=float, default=None, help="(start) cue filter break frequency, rad/s (None: 10)")
     p.add_argument("--lr", type=float, default=0.05, help="Adam learning rate on the log parameters (--optimizer adam)")
     p.set_defaults(func=cmd_calibrate)
-    p = add("remnant", "normalised effective-remnant PSD as a reference CSV")
-    _remnant_common(p)
+    p = add("remnant", "normalised effective-remnant PSD of a remnant task, run by the kernel, as a reference CSV")
+    _remnant_common(p, plant_required=False)
+    p.add_argument("--task", default=None, metavar="NAME_OR_FILE",
+                   help="a remnant task (remnant_rate, remnant_accel, or a task file with one cue block); "
+                        "default: the built-in one whose Y_PF form fits --plant")
     p.add_argument("--dvar", type=float, required=True, help="cue noise variance dvar (> 0)")
+    p.add_argument("--ts", type=float, default=0.06, help="cue sample-and-hold period, s")
+    p.add_argument("--del-v", type=float, default=0.0, help="visual delay del_v, s")
     p.add_argument("--seeds", type=int, default=16, help="number of seeds")
     p.add_argument("--seed-start", type=int, default=0, help="first seed")
     p.add_argument("--w-f", type=float, default=None, help="cue filter break frequency, rad/s (None: 10)")
