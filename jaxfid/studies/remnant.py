@@ -692,7 +692,12 @@ def remnant_configs(task: str = "remnant_rate", dvars=(1.0,), *, ts: float = 0.0
     starts with the record, as :class:`RemnantModel`'s) for ``settle`` s plus
     ``segments`` half-overlapping Welch segments of ``nperseg`` steps."""
     from ..config import SimConfig
+    from ..task.schema import load_task
 
+    t = load_task(task)
+    if len(t.cue_channels) != 1:
+        raise ValueError(f"task: {t.name!r} has {len(t.cue_channels)} cue blocks {list(t.cue_channels)}; a remnant "
+                         f"study needs a task with exactly one (remnant_rate, remnant_accel)")
     steps = check_integer_steps("settle", settle, dt, minimum=0) + (int(segments) + 1) * int(nperseg) // 2
     return [SimConfig(name=f"dvar={float(dv):g}", task=task, task_params=tuple(task_params), dvar=(float(dv),),
                       ts=ts, dt=dt, w_f=w_f, clip=clip, del_v=del_v, lead_in=0.0, duration=round(steps * dt, 9))
