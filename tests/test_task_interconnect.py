@@ -423,7 +423,10 @@ def test_kernel_converges_to_the_interconnection_at_first_order(name):
     ========  ==========  ==========  ===========  ===========  ============
 
     (the same from 2 s on; nieuwenhuizen2008_ks2, forcing up to 16.3 rad/s: u_p record
-    0.102 / 0.051 / 0.025 and its DFT 0.084 / 0.042 / 0.021 with one-to-one motion)
+    0.102 / 0.051 / 0.025 and its DFT 0.084 / 0.042 / 0.021 with one-to-one motion;
+    remnant_rate, delta record 8.7e-3 / 4.3e-3 / 2.2e-3 (ratios 2.01, 2.01), its DFT
+    1.0e-2 / 5.1e-3 / 2.5e-3; remnant_accel 2.5e-2 / 1.3e-2 / 6.3e-3 (1.99, 2.00) and
+    2.1e-2 / 1.1e-2 / 5.3e-3 (1.97, 1.99), without del_v; with del_v = 0.04 s alike)
 
     A dt-independent difference (a wrong gain, delay or connection) would leave an error
     floor and the ratio would fall towards 1.

@@ -10,10 +10,11 @@ Elements, in this order (the order fixes the state order of the assembled core):
    'motion') and the motion filter ``W.<channel>`` (-> the felt signal);
 4. the task's ``[blocks]`` in file order;
 5. the task's ``[loops]`` in file order: a compensator is one block ``gain * tf``; a
-   structural loop (Hess's model, SPEC 4) is ``Y_e.<loop>`` (error -> ``ue0_<loop>``),
-   ``tau0.<loop>`` (-> ``ue_<loop>``, group 'pilot'), ``junction.<loop>``
-   (``u = ue - u_m - K_mdot felt``), ``Y_NM.<loop>`` (-> ``deltaM_<loop>``),
-   ``Y_FS.<loop>`` (-> the control), ``Y_PF.<loop>`` = K_PF (-> ``u_m_<loop>``).
+   structural loop (Hess's model, SPEC 4) is ``Y_e.<loop>`` (K_e Y_e where the loop has
+   a K_e; error -> ``ue0_<loop>``), ``tau0.<loop>`` (-> ``ue_<loop>``, group 'pilot'),
+   ``junction.<loop>`` (``u = ue - u_m - K_mdot felt``), ``Y_NM.<loop>`` (->
+   ``deltaM_<loop>``), ``Y_FS.<loop>`` (-> the control), ``Y_PF.<loop>`` = K_PF (times the
+   loop's ``Y_PF`` shorthand where it has one; -> ``u_m_<loop>``).
 
 A compensator with ``rate_form = true`` reads its error and the separately sensed rate
 of that error (two cued channels, SPEC 5): ``K N(s)/D(s)`` with ``N = n1 s + n0`` is
@@ -584,7 +585,8 @@ def _solve_group(task: Task, members: list, solved: dict) -> dict:
 @functools.lru_cache(maxsize=32)
 def solve_gains(task: Task) -> dict:
     """``{'<loop>.<gain>': value}`` for every solved gain of ``task``, innermost loops
-    first (file order within a depth), each
+    first (file order within a depth; the gains of one ``group`` together,
+    :func:`_solve_group`, when its first member comes), each
     on the nominal vehicle (the nominal motion preset, no delays, cues off) with its loop
     alone (:func:`loop_cut`) and the gains solved before it in place.  Among the roots of
     the specification in the gain's ``range`` the first whose loop is stable is taken

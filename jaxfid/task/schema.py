@@ -2,7 +2,8 @@
 
 A task file (TOML) describes, with named signals throughout:
 
-* ``[vehicle]``: a state-space model with named states, inputs, outputs and units;
+* ``[vehicle]``: a state-space model with named states, inputs, outputs and units, or
+  transfer functions in shorthand per (output, input) (``tf``), realised by python-control;
 * ``[sensing.visual]``: the vehicle outputs the pilot sees, each through the simulator's
   visual delay ``del_v`` (``<s>`` -> ``<s>_v``);
 * ``[sensing.motion.<channel>]``: each motion channel, a vehicle output felt through the
@@ -13,8 +14,9 @@ A task file (TOML) describes, with named signals throughout:
   ``delay``, ``cue`` (a visual cue model, SPEC 6);
 * ``[loops.<name>]``: the pilot's loops, outer before inner as written: ``compensator``
   (a gain times a shorthand transfer function) or ``structural`` (Hess's structural model:
-  Y_e, tau0, Y_NM, Y_FS, Y_PF = K_PF, vestibular gain K_mdot on a felt signal); a gain
-  given as a table ``{solve = ...}`` is solved for its specification;
+  Y_e (times an optional gain K_e), tau0, Y_NM, Y_FS, Y_PF = K_PF (times an optional
+  shorthand ``Y_PF``), vestibular gain K_mdot on a felt signal); a gain given as a table
+  ``{solve = ...}`` is solved for its specification, gains of one ``group`` together;
 * ``[forcing]``: the external signals and how they are made (inverse dynamics of desired
   trajectories: Eq. 11's smooth repositioning);
 * ``[metric]``: the HQSF axes, |numerator / command|, and which of them the metric averages;
