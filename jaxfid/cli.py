@@ -31,6 +31,7 @@ def format_loop_report(rep: dict) -> str:
             lines.append(
                 f"{m:8s} {lp:6s} {_fmt(e.get('K_PF', e.get('gain')), 4):>8s} {_fmt(e['crossover_rad_s']):>10s} "
                 f"{_fmt(e['phase_margin_deg'], 1):>8s} {_fmt(e['gain_margin_db'], 2):>8s} {_fmt(e['stable']):>7s}  {cr}"
+                + (f"  (K_e = {_fmt(e['K_e'], 4)})" if "K_e" in e else "")
             )
     return "\n".join(lines)
 
