@@ -69,6 +69,23 @@ def test_mimo_vehicle_tf_frequency_response():
     assert task.units["m"] == "deg"
 
 
+def test_tf_vehicle_task_round_trips_through_toml(tmp_path):
+    """A task whose vehicle is given by transfer functions (the MIMO table and the built-in
+    SISO string) is written by :meth:`Task.to_toml` and read back (``tomllib``) to an equal
+    task with the same realised vehicle."""
+    import tomllib
+
+    for raw in (load_task("remnant_accel").raw,
+                _with_vehicle("remnant_rate", {"tf": [["1/(0)"], ["2/(1)"]], "inputs": ["delta"],
+                                               "outputs": ["m", "z"]})):
+        t = task_from_dict(raw)
+        back = task_from_dict(tomllib.loads(t.to_toml()))
+        assert back == t
+        for a, b in zip((t.vehicle.A, t.vehicle.B, t.vehicle.C, t.vehicle.D),
+                        (back.vehicle.A, back.vehicle.B, back.vehicle.C, back.vehicle.D)):
+            assert np.array_equal(a, b)
+
+
 @pytest.mark.parametrize("vehicle, match", [
     ({"tf": "(1)(2)/(0)", "inputs": ["delta"], "outputs": ["m"]}, r"vehicle\.tf: .*improper"),
     ({"tf": [["1/(0)", "(1)^2/(2)"]], "inputs": ["delta", "d2"], "outputs": ["m"]}, r"vehicle\.tf\[0\]\[1\]: .*improper"),
