@@ -507,8 +507,8 @@ def _solve_group(task: Task, members: list, solved: dict) -> dict:
     its ``break``), are driven to zero by ``scipy.optimize.least_squares`` over the log
     of each gain's magnitude inside its ``range`` (trust-region reflective, from the
     best points of a grid of ``GROUP_STARTS`` values per gain).  Among the solutions
-    (residuals below 1e-10) the one with the smallest gains (compared in the group's
-    order, by magnitude) whose every member meets its specification on the loop's actual
+    (residuals below 1e-10) the one with the smallest gains (magnitudes compared in the
+    group's order: innermost loop first, a structural loop's K_e before its K_PF) whose every member meets its specification on the loop's actual
     margins (a crossover is the lowest 0 dB crossing, to 1e-9 relative) and whose loops are
     stable (Pade 6) is taken; none: a TaskError naming the group and the residuals."""
     from ..model.loop import loop_margins
