@@ -37,7 +37,7 @@ from ..model.network import Cue, Delay, Lti, Network, static_block, tf_block
 from ..model.notation import parse
 from .schema import Task, TaskError
 
-__all__ = ["build_network", "check_task", "solve_gains", "checked_gains", "loop_gain", "loop_cut", "closed_loop_stable",
+__all__ = ["build_network", "check_task", "solve_gains", "checked_gains", "loop_gain", "loop_gain_fn", "loop_cut", "closed_loop_stable",
            "loop_signals", "motion_filters", "structural_signals", "FORMS"]
 
 FORMS = ("two_cues", "combined")
@@ -397,12 +397,16 @@ def loop_gain(task: Task, net: Network, loop: str, omega, *, single: bool = True
     """L(j w) of ``loop``, delays exact, cues off: broken at :func:`loop_break`; with
     ``single`` every loop not nested inside it is open (:func:`loop_cut`), else only the
     loops outside it.  An outer loop is broken at its output with every other loop closed."""
+    return loop_gain_fn(task, net, loop, single=single)(omega)
+
+
+def loop_gain_fn(task: Task, net: Network, loop: str, *, single: bool = True):
+    """:func:`loop_gain` as a function of the frequencies, the cut network assembled once."""
     brk = loop_break(task, loop)
     cut = loop_cut(task, loop) if single else ()
-    net = net.cut(*(cut + (brk,)))
-    core = net.core(delays="port", cues="off")
-    H = core.freqresp(omega, externals=[brk])
-    return -H[:, core.index(brk + "__ret"), 0]
+    core = net.cut(*(cut + (brk,))).core(delays="port", cues="off")
+    i = core.index(brk + "__ret")
+    return lambda omega: -core.freqresp(omega, externals=[brk])[:, i, 0]
 
 
 def unstable_modes(A: np.ndarray, C: np.ndarray | None = None, *, tol: float = 1e-9) -> np.ndarray:
@@ -529,10 +533,19 @@ def _solve_group(task: Task, members: list, solved: dict) -> dict:
 
     def res(x):
         net = build_network(task, gains=gains_of(x), placeholder=1.0)
+        fns = {}  # one assembled loop per member loop, its values at repeated frequencies reused
+
+        def L_of(name):
+            if name not in fns:
+                f, memo = loop_gain_fn(task, net, name), {}
+                fns[name] = lambda w: memo[tuple(np.atleast_1d(w))] if tuple(np.atleast_1d(w)) in memo else \
+                    memo.setdefault(tuple(np.atleast_1d(w)), f(w))
+            return fns[name]
+
         out = []
         for (lp, g), sp in zip(members, specs):
             wc = wc_of.get((lp.name, loop_break(task, lp.name)))
-            out.append(_scaled_residual(sp.spec, sp.target, lambda w, lp=lp: loop_gain(task, net, lp.name, w), wc))
+            out.append(_scaled_residual(sp.spec, sp.target, L_of(lp.name), wc))
         return np.array(out)
 
     def safe(x):
@@ -557,25 +570,23 @@ def _solve_group(task: Task, members: list, solved: dict) -> dict:
         if np.all(np.abs(r.fun) < 1e-10) and not any(np.allclose(r.x, s_, rtol=0, atol=1e-7) for s_ in sols):
             sols.append(r.x)
     cands = []
-    for x in sols:
-        g = gains_of(x)
+    for g in sorted((gains_of(x) for x in sols), key=lambda g: tuple(abs(g[k]) for k in keys)):
         net = build_network(task, gains=g)
         ok = True
         for (lp, gn), sp in zip(members, specs):
-            m = loop_margins(lambda w, lp=lp: loop_gain(task, net, lp.name, w), np.logspace(-3, 3, 6001))
+            m = loop_margins(loop_gain_fn(task, net, lp.name), np.logspace(-3, 3, 2001))
             if sp.spec == "crossover":
                 ok &= m["crossover_rad_s"] is not None and abs(m["crossover_rad_s"] - sp.target) < 1e-9 * sp.target
             elif sp.spec == "phase_margin":
                 ok &= m["phase_margin_deg"] is not None and abs(m["phase_margin_deg"] - sp.target) < 1e-6
             ok &= closed_loop_stable(task, net, lp.name)
-        cands.append((tuple(abs(g[k]) for k in keys), ok, {k: g[k] for k in keys}))
-    for _, ok, g in sorted(cands, key=lambda c: c[0]):
-        if ok:
-            return g
+        if ok:  # the smallest gains that meet the specifications with a stable loop
+            return {k: g[k] for k in keys}
+        cands.append({k: g[k] for k in keys})
     best = order[0] if order else None
     raise TaskError(f"{where}: no gains in their ranges {[list(sp.range) for sp in specs]} meet "
                     f"{', '.join(f'{sp.spec} = {sp.target}' for sp in specs)} together (group {name!r}) with a stable "
-                    f"loop; " + (f"solutions found but refused (actual margins or stability): {[c[2] for c in cands]}"
+                    f"loop; " + (f"solutions found but refused (actual margins or stability): {cands}"
                                  if cands else f"smallest residual on the start grid {norms[best]:.3g} at "
                                  f"{ {k: _from_x(v, sp.range) for k, v, sp in zip(keys, grid[best], specs)} }"
                                  if best is not None else "no start point could be evaluated")
