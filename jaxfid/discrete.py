@@ -128,6 +128,9 @@ class DiscreteSystem(NamedTuple):
     dvar: np.ndarray  # per hold
     Cw: np.ndarray | None = None  # (n_wf, n): write-first line inputs C_w x (no feedthrough)
     Mrec: np.ndarray | None = None  # (n + m, 2 n_hold): cued errors, then cue outputs
+    #: (n + m, n_platform): the platform excursions ``[x, u] @ Mplat`` of a step
+    #: (:mod:`jaxfid.task.platform`), read by the rollout only when asked (``KernelStatic.platform``)
+    Mplat: np.ndarray | None = None
 
 
 def cue_record_signals(lay: Layout) -> tuple:
@@ -181,6 +184,11 @@ class DiscreteModel:
     dvar: np.ndarray
     #: per hold, the row of its cue's output x_hat (``phi_e_hat``, ...)
     cue_out_rows: list = dataclasses.field(default_factory=list)
+    #: the platform excursions (:class:`jaxfid.task.platform.PlatformQuantity`) and their
+    #: rows over the states and the inputs (the fixed u order)
+    platform: tuple = ()
+    plat_C: np.ndarray | None = None
+    plat_D: np.ndarray | None = None
 
     def system(self, n_pad: int | None = None, L_wf: int | None = None, L_rf: int | None = None) -> DiscreteSystem:
         """Fused arrays, states zero-padded to ``n_pad`` (padded states stay zero)."""
@@ -225,7 +233,12 @@ class DiscreteModel:
         t = np.zeros((N, len(rows)))
         t[:n] = self.C[rows].T
         Mrec = np.vstack([t, self.D[rows].T])
-        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy(), Cwp, Mrec)
+        npl = len(self.platform)
+        Mplat = np.zeros((N + m, npl))
+        if npl:
+            Mplat[:n] = self.plat_C.T
+            Mplat[N:] = self.plat_D.T
+        return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy(), Cwp, Mrec, Mplat)
 
 
 def build_discrete(cfg: SimConfig, gains: dict | None = None) -> DiscreteModel:
@@ -274,6 +287,13 @@ def build_discrete(cfg: SimConfig, gains: dict | None = None) -> DiscreteModel:
         placed.update(lev)
     chan = tuple(channels.index(h.param) for h in holds)
     dv = cfg.effective_dvar()
+    from .task.builder import motion_filters
+    from .task.platform import platform_quantities, platform_rows
+    over = dict(cfg.motion_overrides)
+    text = {ch: over.get(ch, task.presets[cfg.motion][ch]) for ch in task.motion_channels} if task.motion else {}
+    plat = platform_quantities(task, motion_filters(task, cfg.motion, over or None), text) if task.motion else ()
+    pC, pD = platform_rows(task, net, core, plat)
+    pD = pD[:, cols]
     layout = Layout(
         n=core.A.shape[0], wf_names=tuple(p.name for p in wf), rf_names=tuple(p.name for p in rf),
         hold_channels=chan, hold_levels=tuple(levels), period=cfg.n_hold if cfg.cues else 1,
@@ -285,6 +305,7 @@ def build_discrete(cfg: SimConfig, gains: dict | None = None) -> DiscreteModel:
         cfg, layout, Ad, Bd, core.C, D, core.signals,
         [core.index(p.input) for p in wf], [core.index(p.input) for p in rf], hold_in_rows,
         [core.index(s) for s in out_signals], n_wf, n_rf, np.array([dv[c] for c in chan], float), cue_out_rows,
+        plat, pC, pD,
     )
 
 
@@ -356,7 +377,7 @@ def stack_systems(models: list[DiscreteModel]):
         tuple(np.stack([s.Mh[i] for s in systems]) for i in range(len(lay0.hold_levels))),
         np.stack([s.n_wf for s in systems]), np.stack([s.n_rf for s in systems]),
         np.stack([s.dvar for s in systems]), np.stack([s.Cw for s in systems]),
-        np.stack([s.Mrec for s in systems]),
+        np.stack([s.Mrec for s in systems]), np.stack([s.Mplat for s in systems]),
     )
     step_lines, out_alias = step_structure(lay0, systems)
     layout = replace(lay0, n=n, L_wf=L_wf, L_rf=L_rf, step_lines=step_lines, out_alias=out_alias)

@@ -119,6 +119,10 @@ class Reductions(NamedTuple):
     # the bins k = 1 .. n_bins of the segment (omega_k = 2 pi k / T), per axis (roll, heave)
     welch_cu: jnp.ndarray | None = None  # (B, 2, n_bins, 2): [Re, Im] of P_cu, c = phi_c / hdot_c, u = u_m
     welch_cc: jnp.ndarray | None = None  # (B, 2, n_bins): P_cc
+    # only with ``KernelStatic.platform`` (else None): the platform excursions (issue 16 item 2,
+    # ``DiscreteSystem.Mplat``, :mod:`jaxfid.task.platform`) over the run's steps
+    plat_sq: jnp.ndarray | None = None  # (B, n_platform) sum of squares
+    plat_max: jnp.ndarray | None = None  # (B, n_platform) max |.|
 
 
 class _Carry(NamedTuple):
@@ -583,6 +587,10 @@ class KernelStatic:
     welch : WelchSpec, optional
         also stream the Welch spectra of c and u_m per axis (issue 13; ``Reductions``
         fields ``welch_cu``, ``welch_cc``).  Without it the kernel's program is unchanged.
+    platform : bool
+        also reduce the platform excursions ``[x, u] @ Mplat`` of every step (issue 16 item
+        2; ``Reductions`` fields ``plat_sq``, ``plat_max``; with ``records``, their records
+        after the others).  Without it the kernel's program is unchanged.
     """
 
     lay: Layout
@@ -598,6 +606,18 @@ class KernelStatic:
     mesh: object = None
     cue_records: bool = False
     welch: WelchSpec | None = None
+    platform: bool = False
+
+
+def _platform_map(lay: Layout, sys: DiscreteSystem, Lb: int):
+    """The platform excursions of a step block (``DiscreteSystem.Mplat``), as
+    :func:`_cue_record_map`: ``(WpT, WphT, Wpe)`` with ``WpT @ [x; win] + WphT @ [held;
+    held r] + e_blk @ Wpe`` their values by (step, excursion), ``win`` every line's window."""
+    no, npl = lay.n_out, sys.Mplat.shape[-1]
+    aug = sys._replace(M=jnp.concatenate([sys.M, sys.Mplat], axis=1))
+    mt = _block_map(lay, aug, Lb, kept=tuple(range(no, no + npl)))
+    a = lay.n + (lay.n_wf + lay.n_rf) * Lb
+    return mt.W[:a, a:].T, mt.W[a:, a:].T, mt.We[:, a:]
 
 
 def _cue_record_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -672,6 +692,9 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     cue = bool(records and st.cue_records and nh)
     if cue:
         WcT, WchT, Wce = _cue_record_map(lay, sys, Lb)
+    npl = int(sys.Mplat.shape[-1]) if st.platform else 0
+    if npl:
+        WpT, WphT, Wpe = _platform_map(lay, sys, Lb)
     rows_in = np.concatenate([np.arange(n), (n + np.array(sl, int)[:, None] * Lb + np.arange(Lb)[None, :]).reshape(-1)])
     WT = mt.W[rows_in].T  # (O, n + n_sl Lb): [x; win of the step-read lines] -> block outputs
     WhT = mt.W[n + nd * Lb:].T  # (O, 2 n_hold): the held cues' part, the same for every block of a period
@@ -715,6 +738,9 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
             e_al = e_al.at[:, :, :, na - nt:, 0].set(-ydes_b.reshape(Gp, nsub, Lb, nt))
         e_hold = tuple((ext_b[:, 0] @ h[4])[..., None] for h in mt.hold)  # (Gp, n_lev, 1) per level
         e_cue = (ext_b.reshape(Gp, nsub, Lb * ne) @ Wce)[..., None] if cue else None  # (Gp, nsub, Lb 2 n_hold, 1)
+        if npl:  # the platform excursions' command terms, after the cue records'
+            e_pl = (ext_b.reshape(Gp, nsub, Lb * ne) @ Wpe)[..., None]  # (Gp, nsub, Lb n_platform, 1)
+            e_cue = e_pl if e_cue is None else (e_cue, e_pl)
         return e_blk, e_hold, e_al, e_cue
 
     seg = jnp.arange(N_SEGMENTS)[None, :]
@@ -733,6 +759,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     def period_body(c, xs):
         e_p, eh_p, m, ea_p, pos, r_new, ec_p = xs  # pos: the buffer position of the period's first step
         x, hist, held, r = c  # the period scan carries no summaries nor counters (once per DFT block)
+        if npl:
+            ec_p, ep_p = ec_p if cue else (None, ec_p)
         win = window(hist, pos, sgroups, Lb)
         if nh:
             g = win if len(sl) == nd else window(hist, pos, groups, 1)  # every line, for the holds
@@ -744,14 +772,19 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         # the held cues' part of every block of the period, once: (O, 2 n_hold) @ (2 n_hold, B)
         c_hr = WhT @ jnp.concatenate([held, held * r], axis=0)
         c_cue = WchT @ jnp.concatenate([held, held * r], axis=0) if cue else None
-        parts, cues = [], []
+        c_pl = WphT @ jnp.concatenate([held, held * r], axis=0) if npl else None
+        parts, cues, pls = [], [], []
         for b in range(nsub):
             if b:
                 win = window(hist, pos + b * Lb, sgroups, Lb)
-            if cue:  # record-only: the cued errors and cue outputs of the block's steps
+            if cue or npl:
                 wall = window(hist, pos + b * Lb, groups, Lb)
+            if cue:  # record-only: the cued errors and cue outputs of the block's steps
                 zc = WcT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ec_p[b] + c_cue)
                 cues.append(zc.reshape(Lb, 2 * nh, B))
+            if npl:  # the platform excursions of the block's steps (padded steps 0)
+                zp = WpT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ep_p[b] + c_pl)
+                pls.append(zp.reshape(Lb, npl, B) * m[b])
             z = WT @ jnp.concatenate([x, win.reshape(len(sl) * Lb, B)], axis=0) + (e_p[b] + c_hr)
             x = z[:n]
             lines = z[n:a_out].reshape(nd, Lb, B)
@@ -768,8 +801,12 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         sq = _rowsum(jnp.concatenate([o[:, no - nt:] * o[:, no - nt:] for o in parts], axis=0))
         sig = _rowmax(ab.reshape(Lb * no, B))  # (B,): the envelope
         stats = jnp.concatenate([sq, emax, sig[None], _rowmax(jnp.abs(x))[None]], axis=0)  # (2 nt + 2, B)
+        if npl:  # (2 nt + 2 + 2 n_platform, B): then the platform's sums of squares and maxima
+            pall = jnp.concatenate(pls, axis=0)  # (nsub Lb, n_platform, B)
+            stats = jnp.concatenate([stats, _rowsum(pall * pall), _rowmax(jnp.abs(pall))], axis=0)
         S = jnp.stack([o[:, :nD] for o in parts])  # (nsub, Lb, nD, B)
-        rec = (jnp.stack(parts), held, jnp.stack(cues) if cue else None) if records else None
+        rec = (jnp.stack(parts), held, jnp.stack(cues) if cue else None,
+               jnp.stack(pls) if npl else None) if records else None
         return (x, hist, held, r), (S, stats, rec)
 
     def block_body(c, xs):
@@ -819,7 +856,15 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         zz = jnp.stack([W2T @ y[0], W2T @ y[1]]).reshape(2, nf, nD, B)  # [Re, Im] by (frequency, signal, seed)
         zre, zim = zz[0], zz[1]
         dft = jnp.stack([red.dft[0] + zre * cb + zim * sb, red.dft[1] + zim * cb - zre * sb])
-        red = Reductions(jnp.where(alive, dft, 0.0), sse, maxerr, peak, env, alive, dstep)
+        red_p = {}
+        if npl:  # as the tracking errors: over real periods, zero for a diverged seed
+            o2 = 2 * nt + 2
+            psq, pmx = st[:, o2:o2 + npl], st[:, o2 + npl:o2 + 2 * npl]  # (Gp, n_platform, B)
+            red_p = dict(
+                plat_sq=jnp.where(alive, red.plat_sq + jnp.sum(jnp.where(real[..., None], psq, 0.0), axis=0), 0.0),
+                plat_max=jnp.where(alive, jnp.maximum(red.plat_max, jnp.max(jnp.where(real[..., None], pmx, 0.0), axis=0)),
+                                   0.0))
+        red = Reductions(jnp.where(alive, dft, 0.0), sse, maxerr, peak, env, alive, dstep, **red_p)
         # keep the last L steps of history; zero the state of the seeds that left the bound (or died before)
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
@@ -835,7 +880,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
 
     z = lambda *s: jnp.zeros(s, dtype)
     red0 = Reductions(z(2, nf, nD, B), z(nt, B), z(nt, B), z(B), z(N_SEGMENTS, B),
-                      jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32))
+                      jnp.ones((B,), bool), jnp.full((B,), -1, jnp.int32),
+                      **(dict(plat_sq=z(npl, B), plat_max=z(npl, B)) if npl else {}))
     c0 = _Carry(z(n, B), z(nd, L + K, B), z(nh, B), z(nh, B), jnp.zeros((), jnp.int32), red0)
     pos_p = jnp.asarray(L + N * np.arange(Gp), jnp.int32)  # buffer position of each period of a DFT block
     nb = blk(noise) if pre else jnp.zeros((nblk,), dtype)  # (nblk, Gp, n_hold, B)
@@ -859,10 +905,11 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         wcu, wcc = (jnp.where(red.alive[:, None, None, None], wcu, 0.0),
                     jnp.where(red.alive[:, None, None], wcc, 0.0))
     red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,
-                     red.peak, red.env.T, red.alive, red.diverge_step, wcu, wcc)
+                     red.peak, red.env.T, red.alive, red.diverge_step, wcu, wcc,
+                     red.plat_sq.T if npl else None, red.plat_max.T if npl else None)
     outs = None
     if records:
-        o, h, cr = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B), (nblk, Gp, nsub, Lb, 2 n_hold, B)
+        o, h, cr, pr = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B), (nblk, Gp, nsub, Lb, 2 n_hold, B)
         o = jnp.swapaxes(o.reshape((Pp * N, no, B)), 1, 2)
         o = o[..., np.argsort(full)]
         o = o.at[..., np.array(track)].add(padp(inp.ydes).reshape(Pp * N, 1, nt))  # y - y_des back to y, h
@@ -870,6 +917,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         pieces = [o, h]
         if cue:  # the cued errors, then the cue outputs
             pieces.append(jnp.swapaxes(cr.reshape((Pp * N, 2 * nh, B)), 1, 2))
+        if npl:  # the platform excursions
+            pieces.append(jnp.swapaxes(pr.reshape((Pp * N, npl, B)), 1, 2))
         outs = jnp.concatenate(pieces, axis=-1)[:P * N]  # (steps_padded, B, n_out + n_hold [+ 2 n_hold])
     return red, outs
 
@@ -940,7 +989,7 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
                   records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False,
-                  welch: WelchSpec | None = None) -> KernelStatic:
+                  welch: WelchSpec | None = None, platform: bool = False) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
     if cue_records and not records:
@@ -950,4 +999,4 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh, cue_records=bool(cue_records), welch=welch)
+                        mesh=mesh, cue_records=bool(cue_records), welch=welch, platform=bool(platform))

@@ -32,7 +32,7 @@ from ..runtime import compile_seconds, ensure_configured, require_x64
 
 __all__ = ["Chunk", "execute", "simulate", "RolloutResult", "seed_layout", "SEED_ALIGN", "memory_estimate",
            "auto_chunk", "memory_note", "dft_store_dtype", "CHUNK_BUDGET_BYTES", "DFT_STORE_BUDGET_BYTES",
-           "REDUCTION_FIELDS", "WELCH_FIELDS", "welch_options", "kernel_welch", "COMMAND_BYTES_PER_STEP",
+           "REDUCTION_FIELDS", "WELCH_FIELDS", "PLATFORM_FIELDS", "welch_options", "kernel_welch", "COMMAND_BYTES_PER_STEP",
            "INPUT_VALUES_PER_STEP", "WELCH_HOP_STEPS", "default_chunk", "CHUNK_TARGET_S"]
 
 #: seeds per device and per tile are padded to a multiple of this (the seed axis is the
@@ -42,6 +42,8 @@ SEED_ALIGN = 8
 REDUCTION_FIELDS = Reductions._fields
 #: the fields that exist only in runs with the Welch spectra on (``execute(welch=)``)
 WELCH_FIELDS = ("welch_cu", "welch_cc")
+#: the fields that exist only in runs with the platform excursions on (``execute(platform=True)``)
+PLATFORM_FIELDS = ("plat_sq", "plat_max")
 
 
 def welch_options(welch) -> WelchOptions | None:
@@ -103,7 +105,7 @@ def _check_dtype(dtype: str):
 
 def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=None,
             load: Callable | None = None, save: Callable | None = None, done: Callable | None = None,
-            commands: Commands | None = None, devices: int | None = None, welch=None) -> dict:
+            commands: Commands | None = None, devices: int | None = None, welch=None, platform: bool = False) -> dict:
     """Run ``chunks`` (:class:`Chunk`) through the kernel.
 
     Parameters
@@ -122,6 +124,10 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=None
     welch : None, True, float or WelchOptions, optional
         Also stream the Welch spectra of c and u_m (issue 13, :func:`welch_options`): the
         arrays then hold ``WELCH_FIELDS`` too (absent without it).
+    platform : bool
+        Also reduce the platform excursions (issue 16 item 2, :mod:`jaxfid.task.platform`):
+        the arrays then hold ``PLATFORM_FIELDS`` too (and, with ``records``, their records
+        after the cue records).
 
     Returns timing: ``build_s``, ``run_s``, ``compile_s``, ``chunks_cached``, ``devices``.
     """
@@ -188,7 +194,7 @@ def execute(chunks, *, dtype: str = "float64", records: bool = False, omega=None
         om_task, band_task = metric_grid(c0.task_model())  # the task's metric grid (the paper's METRIC_OMEGA)
         st = kernel_static(prob.layout, prob.system, omega=om_task if omega is None else omega, dt=c0.dt,
                            bound=c0.bound, clip=c0.clip, records=records, cue_records=records, tile=tile, mesh=mesh,
-                           welch=kernel_welch(wopts, c0, band_task))
+                           welch=kernel_welch(wopts, c0, band_task), platform=platform)
         t1 = _time.perf_counter()
         red, outs = rollout(st, sys, keys, inp, jnp.asarray(sets.reshape(-1), jnp.int32))  # dispatched
         t_run += _time.perf_counter() - t1
@@ -225,6 +231,12 @@ class RolloutResult(NamedTuple):
     welch_cc: np.ndarray | None = None  # (n_cfg, B, 2, n_bins) P_cc
     welch_omega: np.ndarray | None = None  # (n_bins,) rad/s, 2 pi k / T, k = 1 ..
     welch: WelchOptions | None = None
+    # with ``platform=True`` only (issue 16 item 2): the platform excursions over the run
+    platform: tuple = ()  # jaxfid.task.platform.PlatformQuantity per excursion (of the first configuration)
+    platform_rms: np.ndarray | None = None  # (n_cfg, B, n_platform), NaN where not available
+    platform_max: np.ndarray | None = None  # (n_cfg, B, n_platform), NaN where not available
+    #: (n_cfg, n_platform) bool: each configuration's excursion is an output of its filter's states
+    platform_available: np.ndarray | None = None
 
 
 def dft_view(d: np.ndarray) -> np.ndarray:
@@ -236,7 +248,8 @@ def dft_view(d: np.ndarray) -> np.ndarray:
 
 def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="float64",
              chunk: int | None = None, omega=None, progress=None, commands: Commands | None = None,
-             dft_store: str | None = None, devices: int | None = None, welch=None) -> RolloutResult:
+             dft_store: str | None = None, devices: int | None = None, welch=None,
+             platform: bool = False) -> RolloutResult:
     """Simulate configurations of one layout (same model switches, dt, duration, ts, cues,
     clip, bound) for ``seeds``, in memory.
 
@@ -255,6 +268,11 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     ``welch``: also stream the Welch spectra behind ``metric_paper`` (issue 13; None, True
     for the defaults, a segment length in seconds or :class:`jaxfid.config.WelchOptions`):
     they come back as ``welch_cu``, ``welch_cc`` on ``welch_omega``.
+
+    ``platform``: also reduce each motion channel's platform excursions (issue 16 item 2,
+    :mod:`jaxfid.task.platform`): ``platform_rms``, ``platform_max`` per seed over the run
+    (NaN where a configuration's filter has no such output: ``platform_available``), and
+    with ``records`` their records ``records['platform:<channel>.<quantity>']``.
     """
     configs = list(configs)
     c0 = configs[0]
@@ -286,7 +304,8 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
     na = len(task.metric_axes)
     shape = (n_cfg, n_seeds, na, len(omega))
     C, U = np.empty(shape, store), np.empty(shape, store)
-    rest = {f: [] for f in REDUCTION_FIELDS if f != "dft" and (wopts is not None or f not in WELCH_FIELDS)}
+    rest = {f: [] for f in REDUCTION_FIELDS if f != "dft" and (wopts is not None or f not in WELCH_FIELDS)
+            and (platform or f not in PLATFORM_FIELDS)}
     outs, models = [], []
     i0s = list(range(0, n_seeds, chunk))
     chunks = [Chunk(tuple(configs), seeds[:, i0:i0 + chunk]) for i0 in i0s]
@@ -308,7 +327,7 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
             progress(i1, n_seeds)
 
     timing = execute(chunks, dtype=dtype, records=records, omega=omega, done=done, commands=commands, devices=devices,
-                     welch=wopts)
+                     welch=wopts, platform=platform)
     cat = {f: np.concatenate(v, axis=1) for f, v in rest.items()}
     cmds = commands if commands is not None else commands_for(c0)
     steps = cmds.time.size
@@ -321,16 +340,29 @@ def simulate(configs: list[SimConfig], seeds, *, records: bool = False, dtype="f
         no, nh = len(task.out_signals), len(models[0].layout.hold_channels) if models else 0
         rec["held"] = np.moveaxis(o[..., no:no + nh], 1, 2)  # (cfg, B, steps, n_hold)
         if models:  # the cue records: each hold's cued error, then each cue's output (jaxfid.discrete.cue_record_signals)
-            for i, s in enumerate(cue_record_signals(models[0].layout)):
+            cr = cue_record_signals(models[0].layout)
+            for i, s in enumerate(cr):
                 rec["cue:" + s] = np.moveaxis(o[..., no + nh + i], 1, 2)
+            if platform:  # then the platform excursions
+                for i, pq in enumerate(models[0].platform):
+                    rec["platform:" + pq.name] = np.moveaxis(o[..., no + nh + len(cr) + i], 1, 2)
     timing.update(chunk=int(chunk), dft_store=str(store))
     wcu = wcc = wom = None
     if wopts is not None:
         wcu = dft_view(cat["welch_cu"])  # [Re, Im] -> complex (cfg, B, 2, n_bins)
         wcc, wom = cat["welch_cc"], wsp.omega(c0.dt)
+    pq = prms = pmax = pav = None
+    if platform:
+        from ..discrete import build_discrete
+        mods = models or [build_discrete(c) for c in configs]  # every chunk loaded: the quantities from the configs
+        pq = tuple(mods[0].platform)
+        pav = np.array([[q.available for q in md.platform] for md in mods], bool).reshape(len(configs), len(pq))
+        prms = np.where(pav[:, None, :], np.sqrt(cat["plat_sq"] / steps), np.nan)
+        pmax = np.where(pav[:, None, :], cat["plat_max"], np.nan)
     return RolloutResult(
         configs, seeds, np.asarray(omega), C, U, np.sqrt(cat["sse"] / steps), cat["maxerr"], cat["peak"], cat["env"],
-        cat["alive"], cat["diverge_step"], rec, models, cmds, timing, wcu, wcc, wom, wopts)
+        cat["alive"], cat["diverge_step"], rec, models, cmds, timing, wcu, wcc, wom, wopts,
+        pq or (), prms, pmax, pav)
 
 
 #: memory the chunking keeps a run's working set under: the outputs of the chunk computing,

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Task", "TaskError", "load_task", "builtin_tasks", "task_from_dict", "number", "GAIN_SPECS"]
+__all__ = ["Task", "TaskError", "MOTION_KINDS", "motion_kind_from_unit", "load_task", "builtin_tasks", "task_from_dict", "number", "GAIN_SPECS"]
 
 #: specifications a solved gain may be given
 GAIN_SPECS = ("crossover", "phase_margin", "resonant_peak")
@@ -170,11 +170,32 @@ class Block:
     params: dict = field(default_factory=dict)
 
 
+#: what a motion channel's filter W(s) gives the pilot (``[sensing.motion.<channel>].kind``):
+#: a specific force (W acts on an acceleration: the platform's acceleration, velocity and
+#: displacement are W, W/s, W/s^2 of the signal) or an angular rate (W acts on a rate: the
+#: platform's rate and angle are W, W/s); :mod:`jaxfid.task.platform`
+MOTION_KINDS = ("force", "rate")
+
+
+def motion_kind_from_unit(unit: str | None) -> str | None:
+    """The motion kind a signal's unit implies: ``.../s^2`` (an acceleration) -> 'force',
+    ``rad/s`` or ``deg/s`` (an angular rate) -> 'rate'; None when the unit says neither."""
+    u = (unit or "").replace(" ", "")
+    if u.endswith("/s^2") or u.endswith("/s2"):
+        return "force"
+    if u in ("rad/s", "deg/s"):
+        return "rate"
+    return None
+
+
 @dataclass(frozen=True)
 class MotionChannel:
     name: str
     signal: str  # vehicle output
     felt: str  # the felt signal W(s) gives
+    #: 'force' or 'rate' (MOTION_KINDS): the key ``kind``, else from the signal's unit
+    #: (:func:`motion_kind_from_unit`); None when neither says (no platform outputs)
+    kind: str | None = None
 
 
 @dataclass(frozen=True)
@@ -428,11 +449,17 @@ def task_from_dict(raw: dict, *, path: str = "") -> Task:
     motion = []
     for ch, d in sen.get("motion", {}).items():
         w = f"sensing.motion.{ch}"
-        _check_keys(d, ("signal", "felt"), w)
+        _check_keys(d, ("signal", "felt", "kind"), w)
         sig = _str(d, "signal", w)
         if sig not in vout:
             raise TaskError(f"{w}.signal: {sig!r} is not a vehicle output; outputs: {list(vout)}")
-        motion.append(MotionChannel(ch, sig, _str(d, "felt", w)))
+        if "kind" in d:
+            kind = d["kind"]
+            if kind not in MOTION_KINDS:
+                raise TaskError(f"{w}.kind: expected one of {list(MOTION_KINDS)}, got {kind!r}")
+        else:
+            kind = motion_kind_from_unit(units.get(sig))
+        motion.append(MotionChannel(ch, sig, _str(d, "felt", w), kind))
 
     # blocks ---------------------------------------------------------------------------
     blocks = []
