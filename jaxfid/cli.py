@@ -127,7 +127,8 @@ def cmd_simulate(args) -> int:
         raise ValueError(f"--seeds must be >= 2 (the ensemble metric needs two), got {args.seeds}")
     out = check_out_dir(args.out)
     seeds = np.arange(args.seeds)
-    settings = {"config": config_to_dict(cfg), "seeds": seeds.tolist(), "dtype": args.dtype}
+    settings = {"config": config_to_dict(cfg), "seeds": seeds.tolist(), "dtype": args.dtype,
+                **({"platform": True} if args.platform else {})}
     _refuse_other_settings(out / "summary.json", settings, args.force, ("summary.json", "records.npz"))
     from .studies.engine import memory_estimate
 
@@ -137,7 +138,8 @@ def cmd_simulate(args) -> int:
 
     print(memory_note(3, seeds.size, cfg.steps, dtype=args.dtype, records=args.records) +
           " (the configuration, its nominal on the same seeds, the independent nominal)", flush=True)
-    s, r = evaluate(cfg, seeds, dtype=args.dtype, records=args.records, progress=_progress(cfg.name))
+    s, r = evaluate(cfg, seeds, dtype=args.dtype, records=args.records, progress=_progress(cfg.name),
+                    platform=args.platform)
     sv = simulated_verdict(r.alive[0], r.env[0], cfg)
     ok = r.alive[0] & ~sv["diverged"]
     row = s.row()
@@ -160,6 +162,15 @@ def cmd_simulate(args) -> int:
                    "on the same seeds (metric) and on seeds + 10**6 (metric_mean, the floors)",
         "command_shift_s": list(r.commands.shift), "timing": r.timing, "versions": versions(),
     }
+    if args.platform:  # issue 16 item 2: the seeds kept by the summary (neither diverged nor flagged)
+        from .estimate.platform import platform_json
+        from .task.platform import config_platform
+
+        summ["platform"] = platform_json(config_platform(cfg), r.platform_available[0], r.platform_rms[0],
+                                         r.platform_max[0], ok)
+        summ["platform_note"] = ("per motion channel and excursion (W/s^j of the channel's signal, docs/tasks.md): "
+                                 "max = the largest per-seed max |.| over the run, rms = over every seed and step; "
+                                 "seeds that diverged left out; null where not available (the reason given)")
     write_json(out / "summary.json", summ)
     if args.records:
         rec = r.records
@@ -170,6 +181,8 @@ def cmd_simulate(args) -> int:
         arrays.update({sig: rec[sig][0] for sig in task.out_signals})  # every signal the rollout reads
         arrays.update({f"{x}_des": tile(c.desired()[:, k]) for k, x in enumerate(task.tracked)})
         arrays.update({e: tile(c.as_inputs()[:, k]) for k, e in enumerate(task.externals)})
+        if args.platform:
+            arrays.update({k: v[0] for k, v in rec.items() if k.startswith("platform:")})
         write_npz(out / "records.npz", arrays)
     f3 = lambda v: "-" if v is None else f"{v:.3f}"
     ci = "" if s.metric_ci_low is None else f" [95% CI {f3(s.metric_ci_low)}, {f3(s.metric_ci_high)}]"
@@ -180,6 +193,11 @@ def cmd_simulate(args) -> int:
     per_axis = ", ".join(f"{a} {f3(row['metric_' + a])}" for a in axes)
     print(f"  metric {f3(s.metric)} ({per_axis}), metric_mean "
           f"{f3(s.metric_mean)}{ci}; noise floors {f3(s.noise_floor)} / {f3(s.noise_floor_mean)}")
+    if args.platform:
+        for name, d in summ["platform"].items():
+            v = (f"max {d['max']:.4g}, RMS {d['rms']:.4g} {d['unit']}" if d["max"] is not None
+                 else "n/a (" + d.get("not_available", "no seed left").split(":")[0] + ")")
+            print(f"  platform {name}: {v}")
     print(f"wrote {out / 'summary.json'}" + (f" and {out / 'records.npz'}" if args.records else ""))
     return 0
 
@@ -502,6 +520,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="keep the holds, set dvar to 0")
     p.add_argument("--no-cues", action="store_true", help="remove the visual cue models entirely")
     p.add_argument("--records", action="store_true", help="also write records.npz (full time histories)")
+    p.add_argument("--platform", action="store_true",
+                   help="also reduce each motion channel's platform excursions (max and RMS over the run: "
+                        "acceleration/velocity/displacement or rate/angle, docs/tasks.md) into summary.json "
+                        "(and, with --records, their records)")
     p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
     p.add_argument("--max-memory", type=float, default=None, metavar="MB",
                    help="refuse a job estimated above this (default: the machine's available memory)")

@@ -287,11 +287,8 @@ def build_discrete(cfg: SimConfig, gains: dict | None = None) -> DiscreteModel:
         placed.update(lev)
     chan = tuple(channels.index(h.param) for h in holds)
     dv = cfg.effective_dvar()
-    from .task.builder import motion_filters
-    from .task.platform import platform_quantities, platform_rows
-    over = dict(cfg.motion_overrides)
-    text = {ch: over.get(ch, task.presets[cfg.motion][ch]) for ch in task.motion_channels} if task.motion else {}
-    plat = platform_quantities(task, motion_filters(task, cfg.motion, over or None), text) if task.motion else ()
+    from .task.platform import config_platform, platform_rows
+    plat = config_platform(cfg)  # the platform excursions: rows of the motion filters' states (issue 16 item 2)
     pC, pD = platform_rows(task, net, core, plat)
     pD = pD[:, cols]
     layout = Layout(

@@ -98,7 +98,7 @@ SIMULATOR_FIELDS = ("name", "motion", "dvar", "ts", "del_m", "del_v", "motion_ov
 
 _STUDY_KEYS = ("name", "description", "task", "base", "grid", "parameters", "seeds", "outputs", "run")
 _SEEDS_KEYS = ("count", "start")
-_OUTPUT_KEYS = ("keep", "band", "metric_paper", "welch_segment", "window", "pairing")
+_OUTPUT_KEYS = ("keep", "band", "metric_paper", "welch_segment", "window", "pairing", "platform")
 _KEEP = ("hqsf", "hqsf_per_record")
 _RUN_KEYS = ("dtype", "configs_per_chunk", "seeds_per_chunk", "memory_mb")
 _RANGE_KEYS = ("start", "stop", "step")
@@ -154,6 +154,8 @@ class Study:
     memory_mb: float
     resolved: dict  # TOML-able; what ``DIR/study.toml`` holds
     hash: str
+    #: ``[outputs] platform = true``: the platform excursions (issue 16 item 2) as columns
+    platform: bool = False
 
     @property
     def names(self) -> tuple:
@@ -543,6 +545,15 @@ def _resolve(raw: dict) -> Study:
         welch = default_welch(welch, configs, explicit="welch_segment" in outs) if on else None
     except ValueError as exc:
         raise ValueError(f"outputs: {exc}") from None
+    plat = outs.get("platform", False)
+    if not isinstance(plat, bool):
+        raise ValueError(f"outputs.platform: expected true/false, got {plat!r}")
+    if plat:
+        from ..task.platform import platform_channels
+
+        if not platform_channels(base.task_model()):
+            raise ValueError(f"outputs.platform: task {base.task_model().name!r} has no motion channel of a known kind "
+                             f"(set [sensing.motion.<channel>].kind = 'force' or 'rate', docs/tasks.md)")
     # run
     run = raw.get("run", {})
     _check_keys(run, _RUN_KEYS, "run")
@@ -562,12 +573,13 @@ def _resolve(raw: dict) -> Study:
         "outputs": {"keep": list(keep), "band": [lo, hi],
                     **({"metric_paper": False} if welch is None and outs.get("metric_paper", True) is False else {}),
                     **({} if welch is None else {"welch_segment": float(welch.segment)}),  # none: no metric_paper
-                    "window": outs.get("window", "hann"), "pairing": pairing},
+                    "window": outs.get("window", "hann"), "pairing": pairing,
+                    **({"platform": True} if plat else {})},  # absent when off: older studies keep their hash
         "run": {"dtype": dtype, "configs_per_chunk": cpc, "seeds_per_chunk": spc, "memory_mb": float(mem)},
     }
     return Study(name, desc, base, grid, tuple(resolved_params), tuple(points), tuple(configs),
                  np.arange(start, start + count, dtype=np.int64), keep, (lo, hi), welch, pairing, dtype, cpc, spc, float(mem),
-                 resolved, _study_hash(resolved))
+                 resolved, _study_hash(resolved), plat)
 
 
 def default_welch(welch, configs, *, explicit: bool):
@@ -729,7 +741,8 @@ def _plan(study: Study) -> _Plan:
 # -- execution --------------------------------------------------------------------------
 #: the reductions a chunk file holds (per run and seed); see :func:`jaxfid.studies.store.save_chunk`
 _GATHER_FIELDS = ("C", "U", "alive", "env", "rms_err", "max_err", "diverge_step")
-_WELCH_GATHER = ("welch_cu", "welch_cc")  # metric_paper's spectra (issue 13)
+_WELCH_GATHER = ("welch_cu", "welch_cc", "platform_rms", "plat_max")  # metric_paper's spectra (issue 13),
+# the platform excursions (issue 16 item 2): the optional fields
 
 BUILTIN_STUDIES = ("table3", "delays", "dvar", "oh6a_table3", "nieuwenhuizen_motion")
 
@@ -936,7 +949,7 @@ def run_study(study, out_dir, *, progress=None, log=None, devices: int | None = 
                     np.stack([study.seeds[ch.s0:ch.s1] + plan.runs[j].seed_offset for j in ch.runs]), ch.fname)
               for ch in todo]
     timing_engine = execute(chunks, dtype=study.dtype, save=save, done=done, devices=devices,
-                            welch=study.welch) if chunks else {}
+                            welch=study.welch, platform=study.platform) if chunks else {}
     # the linear verdicts once per block, after the runs (computed while a chunk runs they would
     # compete with it for the cores)
     for (gi, bi), mds in models.items():
@@ -1002,6 +1015,8 @@ def _gather(study, plan, cdir, gi, bi) -> dict:
         d["max_err"] = d.pop("maxerr")
         if "welch_cu" in d:
             d["welch_cu"] = dft_view(d["welch_cu"])
+        if "plat_sq" in d:
+            d["platform_rms"] = np.sqrt(d.pop("plat_sq") / steps)
         if not out:
             runs = [int(j) for j in d["runs"]]
             out["index"] = {j: k for k, j in enumerate(runs)}
@@ -1085,6 +1100,7 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
     per_rec_B = {}
     # points grouped by (block, nominal pair): one summarize call each
     todo = {}
+    plat_seed = {}  # point -> (per-seed RMS, per-seed max, alive)
     for i in range(n_pts):
         todo.setdefault((run_block[plan.point_run[i]], plan.point_nominal[i]), []).append(i)
     for (_, (jn, jb)), pts in todo.items():
@@ -1098,6 +1114,8 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
         res = summarize(arr, range(len(pts)), len(pts), len(pts) + 1, study.band, linear=lin, pairing=study.pairing)
         for k, (i, s) in enumerate(zip(pts, res)):
             summaries[i] = s
+            if study.platform:
+                plat_seed[i] = (data["platform_rms"][k], data["plat_max"][k], data["alive"][k])
             if s.hqsf is not None:
                 hq[i] = s.hqsf
             if per_rec is not None:
@@ -1117,8 +1135,20 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
     rows_csv = [[str(i)] + [_cellp(v) for v in pt] + [cell(getattr(s, c)) for c in res_cols]
                 + [cell(cr[c]) for c in crit_cols]
                 for i, (pt, s, cr) in enumerate(zip(study.points, summaries, crit))]
+    plat_cols, plat_rows = (), [{} for _ in study.configs]
+    if study.platform:  # issue 16 item 2: each excursion's max and RMS over the point's kept seeds
+        from ..estimate.platform import platform_columns, platform_row
+        from ..task.platform import config_platform
+
+        for i, cfg in enumerate(study.configs):
+            pq = config_platform(cfg)
+            av = [q.available for q in pq]
+            rms_s, max_s, alive_s = plat_seed[i]
+            plat_rows[i] = platform_row(pq, av, rms_s, max_s, alive_s)
+        plat_cols = platform_columns(config_platform(study.base))
+        rows_csv = [r + [cell(pr[c]) for c in plat_cols] for r, pr in zip(rows_csv, plat_rows)]
     p_csv = out / "results.csv"
-    write_text(p_csv, csv_text(("point",) + names + res_cols + crit_cols, rows_csv))
+    write_text(p_csv, csv_text(("point",) + names + res_cols + crit_cols + plat_cols, rows_csv))
     mc = criteria_json(study.configs, range(len(study.configs)))
     per = mc.pop("configs")
     mc["points"] = [dict(zip(("point",) + names, (i,) + tuple(pt)), motion_filters=per[str(i)])
@@ -1133,6 +1163,15 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
         arrays[c] = np.array([np.nan if getattr(s, c) is None else float(getattr(s, c)) for s in summaries])
     arrays["linear_stable"] = np.array([bool(s.linear_stable) for s in summaries])
     arrays["stable"] = np.array([s.status == "stable" for s in summaries])
+    if study.platform:  # per seed, NaN where not available (jaxfid.task.platform)
+        from ..task.platform import config_platform
+
+        pqs = [config_platform(c) for c in study.configs]
+        arrays["platform_names"] = np.array([q.name for q in pqs[0]])
+        arrays["platform_units"] = np.array([q.unit for q in pqs[0]])
+        av = np.array([[q.available for q in pq] for pq in pqs], bool)[:, None, :]
+        arrays["platform_rms"] = np.where(av, np.stack([plat_seed[i][0] for i in range(n_pts)]), np.nan)
+        arrays["platform_max"] = np.where(av, np.stack([plat_seed[i][1] for i in range(n_pts)]), np.nan)
     if "hqsf" in study.keep:
         arrays["hqsf"] = hq
         arrays["hqsf_nominal"] = hq_nom
@@ -1142,8 +1181,8 @@ def _write_outputs(study: Study, plan: _Plan, out: Path):
             arrays["hqsf_per_record_nominal_B"] = next(iter(per_rec_B.values()))
     p_npz = out / "results.npz"
     write_npz(p_npz, arrays)
-    rows = [dict(zip(("point",) + names, (i,) + tuple(pt)), **s.row(), **cr) for i, (pt, s, cr) in
-            enumerate(zip(study.points, summaries, crit))]
+    rows = [dict(zip(("point",) + names, (i,) + tuple(pt)), **s.row(), **cr, **pr) for i, (pt, s, cr, pr) in
+            enumerate(zip(study.points, summaries, crit, plat_rows))]
     return [p_csv, p_npz, p_mc], rows, summaries, {"hqsf": hq, "hqsf_nominal": hq_nom, "hqsf_per_record": per_rec,
                                              "hqsf_per_record_nominal_B": arrays.get("hqsf_per_record_nominal_B")}
 
@@ -1226,7 +1265,7 @@ def mirror_comparison(rows, a: str = "del_m", b: str = "del_v") -> dict:
 
 # -- one configuration, in memory ---------------------------------------------------------
 def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bool = False, progress=None,
-             welch=None, pairing: str = "paired"):
+             welch=None, pairing: str = "paired", platform: bool = False):
     """Every metric column of ``table3.csv`` for one configuration, in memory: the
     configuration, its nominal on the same seeds (``metric``) and the nominal's
     independent ensemble on seeds ``+ NOMINAL_B_OFFSET`` (``metric_mean``, the floors),
@@ -1235,7 +1274,8 @@ def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bo
     ``config``: a :class:`~jaxfid.config.SimConfig`, a Table 3 name or a configuration
     file; ``seeds``: a count (seeds 0..N-1) or an array of seeds.  Returns
     ``(ConfigSummary, RolloutResult)`` (the result's leading axis: configuration, its
-    nominal, the independent nominal).
+    nominal, the independent nominal).  ``platform``: also the platform excursions
+    (:func:`jaxfid.studies.engine.simulate`).
     """
     from ..estimate.summary import summarize
     from .engine import simulate
@@ -1258,6 +1298,6 @@ def evaluate(config, seeds=32, *, dtype: str = "float64", band=None, records: bo
     wopts = default_welch(WelchOptions() if welch in (None, True) else (
         WelchOptions(segment=float(welch)) if _is_num(welch) else welch), [cfg], explicit=welch not in (None, True))
     r = simulate([cfg, replace(nom, name="nominal"), replace(nom, name="nominal_B")], [s, s, s + NOMINAL_B_OFFSET],
-                 dtype=dtype, records=records, progress=progress, welch=wopts)
+                 dtype=dtype, records=records, progress=progress, welch=wopts, platform=platform)
     summ = summarize(r, [0], 1, 2, tuple(band), pairing=pairing)[0]
     return summ, r

@@ -31,7 +31,7 @@ import numpy as np
 from .schema import Task, TaskError
 
 __all__ = ["PlatformQuantity", "QUANTITIES", "platform_quantities", "platform_rows", "platform_channels",
-           "zeros_at_origin", "excursion_unit"]
+           "zeros_at_origin", "excursion_unit", "config_platform"]
 
 #: the excursions of each kind, with the power j of 1/s that gives them from W
 QUANTITIES = {"force": (("acceleration", 0), ("velocity", 1), ("displacement", 2)),
@@ -135,3 +135,16 @@ def platform_rows(task: Task, net, core, quantities) -> tuple:
             raise TaskError(f"platform: the motion filter of {pq.channel!r} has a pole at the origin")
         C[r, idx] = Cw @ np.linalg.matrix_power(np.linalg.inv(A), pq.order)
     return C, D
+
+
+def config_platform(cfg) -> tuple:
+    """The :class:`PlatformQuantity` of a configuration (a :class:`jaxfid.config.SimConfig`:
+    its task, motion preset and overrides)."""
+    from .builder import motion_filters
+
+    task = cfg.task_model()
+    if not task.motion:
+        return ()
+    over = dict(cfg.motion_overrides)
+    text = {ch: over.get(ch, task.presets[cfg.motion][ch]) for ch in task.motion_channels}
+    return platform_quantities(task, motion_filters(task, cfg.motion, over or None), text)
