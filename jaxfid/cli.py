@@ -292,6 +292,23 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    """Tune motion filters under platform limits (issue 16 item 3, ``docs/tune.md``)."""
+    from .studies.store import check_out_dir
+    from .studies.tune import TUNE_OUTPUTS, load_tune, resolve_tune, run_tune
+
+    spec = resolve_tune(load_tune(args.study), where=str(args.study))  # every key checked before any work
+    out = check_out_dir(args.out)
+    have = [f for f in TUNE_OUTPUTS if (out / f).exists()]
+    if have and not args.force:
+        raise ValueError(f"--out {out}: holds results of a tuning run ({', '.join(have)}); pass --force to replace them")
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    res = run_tune(spec, out, progress=log, figures=not args.no_figures)
+    for p in res["paths"]:
+        print(f"wrote {p}")
+    return 0
+
+
 def cmd_sweep(args) -> int:
     from pathlib import Path
 
@@ -530,6 +547,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--devices", type=_devices, default=None, help="host devices to shard seeds over (default: one per core)")
     p.set_defaults(func=cmd_simulate)
+    p = add("tune", "tune motion filters for fidelity under platform limits (docs/tune.md)")
+    p.add_argument("study", help="tuning study file (TOML, docs/tune.md)")
+    p.add_argument("--out", required=True, help="output directory: tune.json, tuned.toml, tune_arrays.npz, figures")
+    p.add_argument("--force", action="store_true", help="replace the results of an earlier tuning run in --out")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.set_defaults(func=cmd_tune)
     p = add("reproduce", "Table 3 reproduction (the main job)")
     p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per configuration")
     p.add_argument("--out", default="results/table3", help="output directory (rerun with the same one to continue)")

@@ -1,0 +1,116 @@
+"""Figures of a tuning run (``jaxfid tune``, issue 16 item 3), drawn from the files it wrote
+(``tune.json``, ``tune_arrays.npz``), never simulating; headless (Agg)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["tune_figures"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def tune_figures(out_dir) -> list[Path]:
+    """``tune_hqsf.png`` (each axis' ensemble HQSF before and after, with the nominal, on the
+    fresh seeds), ``tune_time.png`` (time histories of one fresh seed: the tracked outputs and
+    every limited excursion, before and after, with the limits), ``tune_progress.png`` (the
+    metric per iteration) and, with a Pareto study, ``tune_pareto.png`` (the best metric for
+    each limit value)."""
+    plt = _plt()
+    out = Path(out_dir)
+    doc = json.loads((out / "tune.json").read_text())
+    z = np.load(out / "tune_arrays.npz")
+    paths = []
+    fs = doc["fresh_seeds"]
+    lab = {t: f"{t} ({doc['metric']} {fs[t]['metric']:.3f})" for t in ("start", "end")}
+    axes = [str(a) for a in z["axes"]]
+    fig, ax = plt.subplots(1, len(axes), figsize=(5 * len(axes), 4), squeeze=False)
+    for k, a in enumerate(axes):
+        h = ax[0, k]
+        h.loglog(z["omega"], z["hqsf_nominal_end"][k], "k-", lw=1, label="nominal (flight)")
+        h.loglog(z["omega"], z["hqsf_start"][k], "C0--", label=lab["start"])
+        h.loglog(z["omega"], z["hqsf_end"][k], "C3-", label=lab["end"])
+        h.set_xlabel("omega, rad/s")
+        h.set_ylabel(f"HQSF |U_M/C|, {a}")
+        h.grid(True, which="both", alpha=0.3)
+        h.legend(fontsize=8)
+    fig.suptitle(f"{doc['name']}: ensemble HQSF on the fresh seeds, before and after tuning")
+    fig.tight_layout()
+    p = out / "tune_hqsf.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    limits = doc["limits"]
+    tracked = [str(x) for x in z["tracked"]]
+    n = len(tracked) + len(limits)
+    fig, ax = plt.subplots(n, 1, figsize=(8, 2.2 * n), sharex=True, squeeze=False)
+    t = z["time"]
+    for k, x in enumerate(tracked):
+        h = ax[k, 0]
+        h.plot(t, z[f"desired:{x}"], "k:", lw=1, label="desired")
+        h.plot(t, z[f"start:{x}"], "C0--", lw=1, label="start")
+        h.plot(t, z[f"end:{x}"], "C3-", lw=1, label="end")
+        h.set_ylabel(x)
+        h.legend(fontsize=7, loc="upper right")
+    for j, lm in enumerate(limits):
+        h = ax[len(tracked) + j, 0]
+        key = f"platform:{lm['name']}"
+        for tag, sty in (("start", "C0--"), ("end", "C3-")):
+            if f"{tag}:{key}" in z.files:
+                h.plot(t, z[f"{tag}:{key}"], sty, lw=1, label=tag)
+        if lm["stat"] == "max":
+            h.axhline(lm["limit"], color="k", lw=0.8)
+            h.axhline(-lm["limit"], color="k", lw=0.8, label=f"limit {lm['limit']:g}")
+        h.set_ylabel(f"{lm['name']}\n{lm['unit']}")
+        h.legend(fontsize=7, loc="upper right")
+    ax[-1, 0].set_xlabel("t, s")
+    fig.suptitle(f"{doc['name']}: one fresh seed before and after tuning")
+    fig.tight_layout()
+    p = out / "tune_time.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    its = doc["iterates"]
+    fig, h = plt.subplots(figsize=(6, 3.5))
+    h.plot([i["iteration"] for i in its], [i["value"] for i in its], "o-")
+    h.set_xlabel("iteration")
+    h.set_ylabel(f"{doc['metric']} (optimisation seeds)")
+    h.grid(True, alpha=0.3)
+    fig.tight_layout()
+    p = out / "tune_progress.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    if doc.get("pareto"):
+        par = doc["pareto"]
+        v = [p["limit"] for p in par]
+        m = [p["metric"] for p in par]
+        fl = [p["noise_floor"] or 0.0 for p in par]
+        fig, h = plt.subplots(figsize=(6, 4))
+        h.errorbar(v, m, yerr=fl, fmt="o-", capsize=3, label="best metric (fresh seeds), bar: noise floor")
+        h.axhline(fs["start"]["metric"], color="C0", ls="--", label=f"start {fs['start']['metric']:.3f}")
+        pl = doc["pareto_limit"]
+        h.set_xlabel(f"limit: {pl['stat']} |{pl['name']}|, {pl['unit']}")
+        h.set_ylabel(doc["metric"])
+        h.grid(True, alpha=0.3)
+        h.legend(fontsize=8)
+        fig.suptitle(f"{doc['name']}: Pareto front, fidelity against platform limit")
+        fig.tight_layout()
+        p = out / "tune_pareto.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths

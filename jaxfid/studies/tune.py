@@ -1,0 +1,719 @@
+"""Motion-filter tuning under platform limits: ``jaxfid tune STUDY.toml --out DIR`` (issue 16
+item 3; the file format in ``docs/tune.md``).
+
+Minimise a fidelity metric (``metric`` or ``metric_paper``) of a configuration over chosen
+continuous simulator parameters (each motion filter's gain, break frequency and damping,
+a cue channel's noise variance, the cue filter's frequency) inside their bounds, subject
+to platform limits (a channel's excursion, :mod:`jaxfid.task.platform`: its max |.| or RMS
+over the run, the worst optimisation seed's value for a max).
+
+Method [R]: projected descent with a derivative-free feasibility step.  The metric's
+gradient comes from the differentiable kernel (:func:`jaxfid.studies.gradient.metric_and_gradient`,
+forward mode, the optimisation seeds held fixed); the optimiser is optax (``adam`` on the
+parameters scaled to [0, 1] by their bounds, or the ``lbfgs`` direction,
+``optax.scale_by_lbfgs``, with a backtracking step); each step is clipped to the bounds
+(projection) and then *backtracked by bisection towards the current point* until every
+limit holds on the optimisation seeds, evaluated by simulation (at most ``backtracks``
+halvings; no feasible fraction: the step is rejected).  So every accepted iterate is
+feasible on the optimisation seeds.  Why not a penalty on the limits' gradients: a limit
+is a maximum over seeds and steps (non-smooth, its gradient one seed's one step), and the
+gradient API differentiates the metric only; the bisection needs nothing but simulations.
+A start that violates a limit is first moved, by bisection, along the segment towards the
+*least-motion corner* of the bounds (every gain at its lower bound, every break frequency
+at its upper bound, dampings, variances and w_f unchanged), where the platform moves least;
+a corner that also violates a limit is refused.
+
+The tuned point is then checked by simulation on a disjoint set of fresh seeds: the metric
+before and after with its noise floor, every limit and whether it holds; a tuned point that
+violates a limit on the fresh seeds is bisected back towards the (feasible) start on those
+seeds, and ``tune.json`` says so.  Nothing non-finite is written: a non-finite gradient or
+metric raises, naming the parameter and the seeds.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..config import SimConfig, config_to_dict, config_to_toml
+
+__all__ = ["TuneSpec", "Limit", "load_tune", "resolve_tune", "apply_params", "param_value", "evaluate_point",
+           "run_tune", "descend", "limits_at", "TUNE_OUTPUTS", "TuneError", "TUNE_KEYS", "PARAM_PATTERN"]
+
+TUNE_KEYS = ("name", "description", "task", "base", "metric", "parameters", "seeds", "limits", "optimiser", "pareto",
+             "duration")
+_SEED_KEYS = ("optimise", "check")
+_OPT_KEYS = ("method", "learning_rate", "iterations", "backtracks", "tolerance")
+_PARETO_KEYS = ("limit", "values", "iterations")
+METHODS = ("adam", "lbfgs")
+#: the files a tuning run writes (``--force`` replaces them)
+TUNE_OUTPUTS = ("tune.json", "tuned.toml", "tune_arrays.npz", "tune_hqsf.png", "tune_time.png", "tune_progress.png",
+                "tune_pareto.png")
+METRICS = ("metric", "metric_paper")
+#: the parameters a tuning may vary: ``motion_{gain,break,zeta}_<axis>``, ``dvar_<channel>``, ``w_f``
+PARAM_PATTERN = re.compile(r"(motion_(gain|break|zeta)_(?P<axis>\w+)|dvar_(?P<channel>\w+)|w_f)$")
+
+
+class TuneError(ValueError):
+    """A tuning study that cannot be run; the message starts with the key path."""
+
+
+@dataclass(frozen=True)
+class Limit:
+    """A platform limit: ``stat`` ('max' or 'rms') of excursion ``channel.quantity`` <= ``value``."""
+
+    channel: str
+    quantity: str
+    stat: str
+    value: float
+    unit: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"{self.channel}.{self.quantity}"
+
+    @property
+    def key(self) -> str:
+        return f"limits.{self.channel}.{self.quantity}"
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    """A resolved, validated tuning study (:func:`resolve_tune`)."""
+
+    name: str
+    description: str
+    base: SimConfig
+    metric: str
+    bounds: dict  # parameter -> (low, high)
+    start: dict  # parameter -> the base configuration's value
+    seeds: np.ndarray  # optimisation seeds
+    check_seeds: np.ndarray  # fresh seeds, disjoint
+    limits: tuple  # Limit
+    method: str
+    learning_rate: float
+    iterations: int
+    backtracks: int
+    tolerance: float
+    pareto: dict | None  # {"limit": Limit name, "values": [...], "iterations": int}
+    raw: dict
+
+    @property
+    def names(self) -> tuple:
+        return tuple(self.bounds)
+
+
+# -- parameters -------------------------------------------------------------------------
+def _motion_form(text: str):
+    """(gain, numerator text, zeta or None, w) of a Table 1 shorthand ``K N/[zeta,w]`` or
+    ``K N/(w)``; None for another form."""
+    from .study import _motion_parts
+
+    m = _motion_parts(text)
+    if m is None:
+        return None
+    if m["wn"] is not None:
+        return float(m["g"]), m["num"], float(m["z"]), float(m["wn"])
+    return float(m["g"]), m["num"], None, float(m["w1"])
+
+
+def _fmt(v: float) -> str:
+    return f"{float(v):.12g}"
+
+
+def _filter_text(cfg: SimConfig, axis: str) -> str:
+    task = cfg.task_model()
+    return dict(cfg.motion_overrides).get(axis, task.presets[cfg.motion][axis])
+
+
+def param_value(cfg: SimConfig, name: str, where: str = "parameters") -> float:
+    """The value of tuning parameter ``name`` in ``cfg`` (refused, naming ``where.name``,
+    when the configuration has no such parameter)."""
+    m = PARAM_PATTERN.match(name)
+    if m is None:
+        raise TuneError(f"{where}.{name}: unknown parameter; expected motion_gain_<axis>, motion_break_<axis>, "
+                        f"motion_zeta_<axis>, dvar_<channel> or w_f")
+    if name == "w_f":
+        return float(cfg.w_f)
+    task = cfg.task_model()
+    if m["channel"] is not None:
+        ch = m["channel"]
+        if ch not in task.cue_channels:
+            raise TuneError(f"{where}.{name}: the task {task.name!r} has no cue channel {ch!r}; "
+                            f"channels: {list(task.cue_channels)}")
+        return float(cfg.dvar[task.cue_channels.index(ch)])  # one value per cue block, in file order
+    ax, kind = m["axis"], m.group(2)
+    if ax not in task.motion_channels:
+        raise TuneError(f"{where}.{name}: the task {task.name!r} has no motion channel {ax!r}; "
+                        f"channels: {list(task.motion_channels)}")
+    text = _filter_text(cfg, ax)
+    form = _motion_form(text)
+    if form is None or (kind == "zeta" and form[2] is None):
+        need = "K N/[zeta,w]" if kind == "zeta" else "K N/[zeta,w] or K N/(w)"
+        raise TuneError(f"{where}.{name}: the {ax} filter of motion {cfg.motion!r} is {text!r}, which has no "
+                        f"{kind} to tune (expected the Table 1 form {need})")
+    g, _, z, w = form
+    return float({"gain": g, "break": w, "zeta": z}[kind])
+
+
+def apply_params(cfg: SimConfig, params: dict, where: str = "parameters") -> SimConfig:
+    """``cfg`` with tuning parameters ``{name: value}`` set (motion filters as overrides in
+    the Table 1 shorthand)."""
+    over = dict(cfg.motion_overrides)
+    dv = list(cfg.dvar)
+    kw = {}
+    for name, v in params.items():
+        param_value(cfg, name, where)  # checks the name against the configuration
+        v = float(v)
+        if name == "w_f":
+            kw["w_f"] = v
+            continue
+        m = PARAM_PATTERN.match(name)
+        if m["channel"] is not None:
+            dv[cfg.task_model().cue_channels.index(m["channel"])] = v
+            continue
+        ax, kind = m["axis"], m.group(2)
+        text = over.get(ax, _filter_text(cfg, ax))
+        g, num, z, w = _motion_form(text)
+        g, z, w = (v if kind == "gain" else g), (v if kind == "zeta" else z), (v if kind == "break" else w)
+        over[ax] = f"{_fmt(g)}{num}/" + (f"[{_fmt(z)},{_fmt(w)}]" if z is not None else f"({_fmt(w)})")
+    try:
+        return replace(cfg, motion_overrides=tuple(sorted(over.items())), dvar=tuple(dv), **kw)
+    except ValueError as exc:
+        raise TuneError(f"{where}: {exc}") from None
+
+
+def _physical(name: str) -> tuple:
+    """The physically allowed range of a parameter (bounds must lie inside)."""
+    if name.startswith("motion_gain_") or name.startswith("dvar_"):
+        return 0.0, math.inf
+    return 1e-9, math.inf  # break frequency, damping, w_f: > 0
+
+
+# -- the study file -------------------------------------------------------------------------
+def _num(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise TuneError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _int(v, where: str, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise TuneError(f"{where}: expected an integer >= {lo}, got {v!r}")
+    return int(v)
+
+
+def _check_keys(d, allowed, where: str):
+    if not isinstance(d, dict):
+        raise TuneError(f"{where}: expected a table, got {d!r}")
+    extra = sorted(set(d) - set(allowed))
+    if extra:
+        raise TuneError(f"{where}: unknown key(s) {extra}; allowed: {sorted(allowed)}")
+
+
+def _seeds(v, where: str) -> np.ndarray:
+    if isinstance(v, int) and not isinstance(v, bool):
+        v = {"count": v}
+    _check_keys(v, ("count", "start"), where)
+    n = _int(v.get("count"), f"{where}.count", 2)
+    s0 = _int(v.get("start", 0), f"{where}.start", 0)
+    return np.arange(s0, s0 + n, dtype=np.int64)
+
+
+def load_tune(path) -> dict:
+    p = Path(path)
+    if not p.is_file():
+        raise TuneError(f"tune: {str(p)!r} is not a file")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise TuneError(f"{p}: not valid TOML: {exc}") from None
+
+
+def _parse_limits(raw: dict, base: SimConfig) -> tuple:
+    from ..task.platform import config_platform
+
+    pq = {q.name: q for q in config_platform(base)}
+    chans = sorted({q.channel for q in pq.values()})
+    _check_keys(raw, chans, "limits") if isinstance(raw, dict) else None
+    if not isinstance(raw, dict):
+        raise TuneError(f"limits: expected a table of <channel>.<quantity> = value, got {raw!r}")
+    for ch in raw:
+        if ch not in chans:
+            raise TuneError(f"limits.{ch}: names no motion channel with platform outputs; channels: {chans}")
+    out = []
+    for ch, d in raw.items():
+        qs = sorted(q.quantity for q in pq.values() if q.channel == ch)
+        _check_keys(d, qs, f"limits.{ch}")
+        for qn, v in d.items():
+            where = f"limits.{ch}.{qn}"
+            if isinstance(v, dict):
+                _check_keys(v, ("max", "rms"), where)
+                if len(v) != 1:
+                    raise TuneError(f"{where}: give one of max = ... or rms = ..., got {v!r}")
+                stat, val = next(iter(v.items()))
+                where = f"{where}.{stat}"
+            else:
+                stat, val = "max", v
+            val = _num(val, where)
+            if val <= 0:
+                raise TuneError(f"{where}: a platform limit must be > 0 ({pq[ch + '.' + qn].unit}), got {val!r}")
+            out.append(Limit(ch, qn, stat, val, pq[f"{ch}.{qn}"].unit))
+    return tuple(out)
+
+
+def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
+    """Validate a tuning study's table (every error names its key path)."""
+    from .study import _base_config
+
+    _check_keys(raw, TUNE_KEYS, where)
+    name = raw.get("name", "tune")
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise TuneError(f"name: expected a word of letters, digits, '_', '-', '.', got {name!r}")
+    desc = raw.get("description", "")
+    if "base" not in raw:
+        raise TuneError("base: missing (a Table 3 configuration, a configuration file or an inline table)")
+    base = _base_config(raw["base"], "base")
+    if "task" in raw:
+        base = replace(base, task=str(raw["task"]))
+    if "duration" in raw:
+        base = replace(base, duration=_num(raw["duration"], "duration"))
+    metric = raw.get("metric", "metric")
+    if metric not in METRICS:
+        raise TuneError(f"metric: expected one of {list(METRICS)}, got {metric!r}")
+    params = raw.get("parameters")
+    if not isinstance(params, dict) or not params:
+        raise TuneError("parameters: expected a table of <parameter> = [low, high] (at least one)")
+    bounds, start = {}, {}
+    for pn, b in params.items():
+        w = f"parameters.{pn}"
+        x0 = param_value(base, pn, "parameters")
+        if not (isinstance(b, list) and len(b) == 2):
+            raise TuneError(f"{w}: expected bounds [low, high], got {b!r}")
+        lo, hi = _num(b[0], f"{w}[0]"), _num(b[1], f"{w}[1]")
+        plo, phi = _physical(pn)
+        if not (plo <= lo < hi):
+            raise TuneError(f"{w}: need {plo:g} <= low < high, got {b!r}")
+        if not (lo <= x0 <= hi):
+            raise TuneError(f"{w}: bounds {b!r} exclude the start {x0:g} (the base configuration's value)")
+        bounds[pn], start[pn] = (lo, hi), x0
+    sd = raw.get("seeds", {})
+    _check_keys(sd, _SEED_KEYS, "seeds")
+    seeds = _seeds(sd.get("optimise", 16), "seeds.optimise")
+    check = _seeds(sd.get("check", {"count": 32, "start": 10_000}), "seeds.check")
+    if np.intersect1d(seeds, check).size:
+        raise TuneError(f"seeds.check: must be disjoint from seeds.optimise ({seeds[0]}..{seeds[-1]}), got "
+                        f"{check[0]}..{check[-1]}")
+    limits = _parse_limits(raw.get("limits", {}), base)
+    opt = raw.get("optimiser", {})
+    _check_keys(opt, _OPT_KEYS, "optimiser")
+    method = opt.get("method", "adam")
+    if method not in METHODS:
+        raise TuneError(f"optimiser.method: expected one of {list(METHODS)}, got {method!r}")
+    lr = _num(opt.get("learning_rate", 0.1), "optimiser.learning_rate")
+    if lr <= 0:
+        raise TuneError(f"optimiser.learning_rate: must be > 0, got {lr!r}")
+    its = _int(opt.get("iterations", 10), "optimiser.iterations", 1)
+    bt = _int(opt.get("backtracks", 4), "optimiser.backtracks", 0)
+    tol = _num(opt.get("tolerance", 1e-4), "optimiser.tolerance")
+    pareto = raw.get("pareto")
+    if pareto is not None:
+        _check_keys(pareto, _PARETO_KEYS, "pareto")
+        ln = pareto.get("limit")
+        names = [lm.name for lm in limits]
+        if ln not in names:
+            raise TuneError(f"pareto.limit: expected one of the limits {names}, got {ln!r}")
+        vals = pareto.get("values")
+        if not (isinstance(vals, list) and len(vals) >= 2):
+            raise TuneError(f"pareto.values: expected a list of at least two limit values, got {vals!r}")
+        vals = [_num(v, f"pareto.values[{i}]") for i, v in enumerate(vals)]
+        for i, v in enumerate(vals):
+            if v <= 0:
+                raise TuneError(f"pareto.values[{i}]: a platform limit must be > 0, got {v!r}")
+        pareto = {"limit": ln, "values": sorted(vals),
+                  "iterations": _int(pareto.get("iterations", its), "pareto.iterations", 1)}
+    return TuneSpec(name, str(desc), base, metric, bounds, start, seeds, check, limits, method, lr, its, bt, tol,
+                    pareto, raw)
+
+
+# -- evaluation by simulation -----------------------------------------------------------------
+def evaluate_point(spec: TuneSpec, params: dict, seeds, *, records: bool = False, limits=None) -> dict:
+    """Simulate the configuration at ``params`` on ``seeds`` (with its nominal and the
+    independent nominal): the metric, its noise floor, each limit's value and whether it
+    holds, the status.  Refuses a non-finite metric naming the seeds."""
+    from ..estimate.platform import platform_row
+    from ..task.platform import config_platform
+    from .study import evaluate
+
+    limits = spec.limits if limits is None else limits
+    cfg = apply_params(spec.base, params)
+    s, r = evaluate(cfg, np.asarray(seeds), records=records, platform=True)
+    pq = config_platform(cfg)
+    row = platform_row(pq, r.platform_available[0], r.platform_rms[0], r.platform_max[0], r.alive[0])
+    lim = {}
+    for lm in limits:
+        v = row[f"platform_{lm.channel}_{lm.quantity}_{lm.stat}"]
+        if v is None:
+            raise TuneError(f"{lm.key}: the {lm.name} excursion of {cfg.motion_overrides or cfg.motion} is not "
+                            f"available (no washout of that order, docs/tasks.md)")
+        lim[lm.name] = {"stat": lm.stat, "value": float(v), "limit": lm.value, "unit": lm.unit, "met": bool(v <= lm.value)}
+    m = getattr(s, spec.metric)
+    floor = s.noise_floor if spec.metric == "metric" else s.metric_paper_floor
+    if s.status != "stable" or m is None or not math.isfinite(m):
+        raise TuneError(f"{spec.metric}: not finite at {params} on seeds {int(seeds[0])}..{int(seeds[-1])} "
+                        f"(status {s.status}, unstable fraction {s.unstable_fraction:.2f})")
+    return {"params": {k: float(v) for k, v in params.items()}, "metric": float(m),
+            "noise_floor": None if floor is None else float(floor), "limits": lim,
+            "feasible": all(v["met"] for v in lim.values()), "status": s.status, "summary": s, "result": r}
+
+
+def limits_at(spec: TuneSpec, params: dict, seeds, limits=None) -> tuple:
+    """``(all met, {limit name: value})`` of the configuration at ``params`` on ``seeds``, by
+    simulation of the configuration alone (its platform excursions; no metric)."""
+    from ..estimate.platform import platform_row
+    from ..task.platform import config_platform
+    from .engine import simulate
+
+    limits = spec.limits if limits is None else limits
+    cfg = apply_params(spec.base, params)
+    r = simulate([cfg], np.asarray(seeds), platform=True)
+    row = platform_row(config_platform(cfg), r.platform_available[0], r.platform_rms[0], r.platform_max[0],
+                       r.alive[0])
+    vals = {}
+    for lm in limits:
+        v = row[f"platform_{lm.channel}_{lm.quantity}_{lm.stat}"]
+        if v is None:
+            raise TuneError(f"{lm.key}: the {lm.name} excursion at {params} is not available (no washout of that "
+                            f"order, or every seed diverged)")
+        vals[lm.name] = float(v)
+    return all(vals[lm.name] <= lm.value for lm in limits), vals
+
+
+_PROBLEMS = {}
+
+
+def _gradient(spec: TuneSpec, params: dict, seeds) -> tuple:
+    """(metric, {param: d metric / d param}) from the differentiable kernel (issue 16 item 1:
+    :class:`jaxfid.studies.gradient.GradientProblem`, built once per seed set, forward
+    mode), the seeds held fixed; refuses a non-finite gradient naming the parameter and seeds."""
+    try:
+        from .gradient import GradientProblem
+    except ImportError:
+        raise TuneError("tune: the gradient API (jaxfid.studies.gradient, issue 16 item 1) is not in this tree") from None
+    key = (spec.name, spec.base, spec.metric, tuple(int(x) for x in seeds))
+    if key not in _PROBLEMS:
+        _PROBLEMS.clear()
+        _PROBLEMS[key] = GradientProblem(spec.base, np.asarray(seeds), metric=spec.metric)
+    try:
+        res = _PROBLEMS[key].forward(list(spec.names), dict(params))
+    except ValueError as exc:
+        raise TuneError(f"parameters: {exc}") from None
+    g = {k: float(res.grad[k]) for k in spec.names}
+    for k, v in g.items():
+        if not math.isfinite(v):
+            raise TuneError(f"parameters.{k}: non-finite gradient ({v}) of {spec.metric} at {params} on seeds "
+                            f"{int(seeds[0])}..{int(seeds[-1])}")
+    if not math.isfinite(float(res.value)):
+        raise TuneError(f"{spec.metric}: non-finite value at {params} on seeds {int(seeds[0])}..{int(seeds[-1])}")
+    return float(res.value), g
+
+
+# -- the descent ---------------------------------------------------------------------------------
+#: a limit within this fraction of its value counts as nearly active (the step slides along it)
+SLIDE_MARGIN = 0.05
+
+
+def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "adam", learning_rate: float = 0.1,
+            iterations: int = 10, backtracks: int = 4, tolerance: float = 1e-4, corner: dict | None = None,
+            caps: dict | None = None, progress=None) -> dict:
+    """Projected descent with a derivative-free feasibility step (module docstring).
+
+    ``caps`` ``{limit name: value}``: the limits behind ``feasible`` (its info gives their
+    values at each point); a step that would raise a nearly active limit (within
+    ``SLIDE_MARGIN``) is first projected onto that limit's tangent, its gradient estimated
+    by one secant probe per coordinate the step moves (the step's own size; simulations of
+    the limits only), so the descent slides along the limit instead of stalling at it.
+
+    ``value_and_grad(x) -> (f, {name: df/dx})``; ``feasible(x) -> (ok, info)``, evaluated
+    by simulation; ``x0``, ``bounds`` ``{name: (lo, hi)}``; ``corner``: the least-motion
+    point towards which an infeasible start is moved.  Works on the parameters scaled to
+    [0, 1] by their bounds.  Returns ``{"x", "value", "iterates", "start", "restored"}``.
+    """
+    import optax
+
+    names = list(x0)
+    lo = np.array([bounds[n][0] for n in names])
+    hi = np.array([bounds[n][1] for n in names])
+    to_x = lambda z: {n: float(v) for n, v in zip(names, lo + np.clip(z, 0.0, 1.0) * (hi - lo))}
+    z = (np.array([x0[n] for n in names]) - lo) / (hi - lo)
+    say = progress or (lambda s: None)
+    restored = None
+    ok, info = feasible(to_x(z))
+    if not ok:
+        if corner is None:
+            raise TuneError("limits: the start violates a limit and there is no least-motion corner to move towards")
+        zc = (np.array([corner[n] for n in names]) - lo) / (hi - lo)
+        okc, infoc = feasible(to_x(zc))
+        if not okc:
+            raise TuneError(f"limits: even the least-motion corner of the bounds {to_x(zc)} violates a limit "
+                            f"({infoc}); widen the bounds or relax the limits")
+        a, b = 0.0, 1.0  # z(t) = z + t (zc - z): t = b feasible
+        for _ in range(max(4, backtracks + 2)):
+            t = 0.5 * (a + b)
+            okt, _ = feasible(to_x(z + t * (zc - z)))
+            a, b = (a, t) if okt else (t, b)
+        z = z + b * (zc - z)
+        restored = {"fraction_towards_corner": b, "corner": to_x(zc), "point": to_x(z)}
+        say(f"  start infeasible: moved {b:.3f} of the way to the least-motion corner")
+    scale = hi - lo
+    if method == "adam":
+        opt = optax.adam(learning_rate)
+    elif method == "lbfgs":
+        opt = optax.chain(optax.scale_by_lbfgs(), optax.scale(-learning_rate))
+    else:
+        raise TuneError(f"optimiser.method: expected one of {list(METHODS)}, got {method!r}")
+    import jax
+
+    state = opt.init(np.asarray(z))
+    update = jax.jit(opt.update)  # one compile; eager optax costs ~0.1 s per step
+    iterates = []
+    f, g = value_and_grad(to_x(z))
+    caps = dict(caps or {})
+    ok_z, v_z = feasible(to_x(z))
+
+    for it in range(iterations):
+        gz = np.array([g[n] for n in names]) * scale  # d f / d z
+        upd, state = update(gz, state, np.asarray(z))
+        d = np.clip(z + np.asarray(upd), 0.0, 1.0) - z
+        slid = []
+        near = [k for k, cap in caps.items() if v_z.get(k, 0.0) >= (1.0 - SLIDE_MARGIN) * cap]
+        if near:  # secant probes of the nearly active limits, one per coordinate the step moves
+            G = {k: np.zeros_like(z) for k in near}
+            for i in np.nonzero(np.abs(d) > 1e-12)[0]:
+                zi = z.copy()
+                zi[i] += d[i]
+                _, vi = feasible(to_x(zi))
+                for k in near:
+                    G[k][i] = (vi[k] - v_z[k]) / d[i]
+            for _ in range(len(near)):  # slide: remove the step's part that raises a nearly active limit
+                for k in near:
+                    if G[k] @ d > 0 and G[k] @ G[k] > 0:
+                        d = d - (G[k] @ d) / (G[k] @ G[k]) * G[k]
+                        if k not in slid:
+                            slid.append(k)
+        d = np.clip(z + d, 0.0, 1.0) - z
+        t, acc = 1.0, None
+        for _ in range(backtracks + 1):
+            zt = z + t * d
+            okt, vt = feasible(to_x(zt))
+            if okt:
+                acc = zt
+                break
+            t *= 0.5
+        rec = {"iteration": it, "x": to_x(z), "value": f, "gradient": dict(g),
+               "step_fraction": t if acc is not None else 0.0, "slid_along": slid}
+        if acc is None:
+            rec["rejected"] = True
+            iterates.append(rec)
+            say(f"  iteration {it}: metric {f:.4f}; step rejected (no feasible fraction in {backtracks} halvings)")
+            continue
+        moved = float(np.max(np.abs(acc - z)))
+        z, v_z = acc, vt
+        f, g = value_and_grad(to_x(z))
+        rec.update(next_x=to_x(z), next_value=f)
+        iterates.append(rec)
+        say(f"  iteration {it}: metric {rec['value']:.4f} -> {f:.4f}, step fraction {t:g}"
+            + (f", sliding along {slid}" if slid else "") + ", " + ", ".join(f"{n} {v:.4g}" for n, v in to_x(z).items()))
+        if moved < tolerance:
+            break
+    return {"x": to_x(z), "value": f, "iterates": iterates, "start": dict(x0), "restored": restored}
+
+
+def _corner(spec: TuneSpec) -> dict:
+    out = dict(spec.start)
+    for n, (lo, hi) in spec.bounds.items():
+        if n.startswith("motion_gain_"):
+            out[n] = lo
+        elif n.startswith("motion_break_"):
+            out[n] = hi
+    return out
+
+
+def _limits_json(limits) -> list:
+    return [{"name": lm.name, "key": lm.key, "stat": lm.stat, "limit": lm.value, "unit": lm.unit} for lm in limits]
+
+
+def _shorthand(cfg: SimConfig) -> dict:
+    task = cfg.task_model()
+    return {ax: _filter_text(cfg, ax) for ax in task.motion_channels}
+
+
+def _tune_once(spec: TuneSpec, limits, iterations: int, progress) -> dict:
+    cache = {}
+
+    def feasible(x):
+        key = tuple(sorted(x.items()))
+        if key not in cache:
+            cache[key] = limits_at(spec, x, spec.seeds, limits)
+        return cache[key]
+
+    vg = lambda x: _gradient(spec, x, spec.seeds)
+    res = descend(vg, feasible, spec.start, spec.bounds, method=spec.method, learning_rate=spec.learning_rate,
+                  iterations=iterations, backtracks=spec.backtracks, tolerance=spec.tolerance, corner=_corner(spec),
+                  caps={lm.name: lm.value for lm in limits}, progress=progress)
+    for it in res["iterates"]:  # every iterate's limits on the optimisation seeds
+        k = tuple(sorted(it["x"].items()))
+        if k in cache:
+            it["limits"] = dict(cache[k][1])
+    return res
+
+
+def _check(spec: TuneSpec, start: dict, end: dict, limits, progress) -> dict:
+    """The start and the tuned point on the fresh seeds; a tuned point violating a limit
+    there is bisected back towards the start (feasible there, else refused)."""
+    say = progress or (lambda s: None)
+    e0 = evaluate_point(spec, start, spec.check_seeds, limits=limits)
+    e1 = evaluate_point(spec, end, spec.check_seeds, limits=limits)
+    back = None
+    if not e1["feasible"]:
+        if not e0["feasible"]:
+            say("  fresh seeds: neither the start nor the tuned point meets every limit")
+        else:
+            a, b = 0.0, 1.0  # x(t) = end + t (start - end)
+            best = e0
+            for _ in range(5):
+                t = 0.5 * (a + b)
+                x = {n: end[n] + t * (start[n] - end[n]) for n in end}
+                et = evaluate_point(spec, x, spec.check_seeds, limits=limits)
+                if et["feasible"]:
+                    b, best = t, et
+                else:
+                    a = t
+            back = {"fraction_towards_start": b, "point": best["params"]}
+            e1 = best
+            say(f"  fresh seeds: the tuned point violated a limit; moved {b:.3f} back towards the start")
+    return {"start": e0, "end": e1, "backtracked": back}
+
+
+def _point_json(e: dict) -> dict:
+    return {k: e[k] for k in ("params", "metric", "noise_floor", "limits", "feasible", "status")}
+
+
+def run_tune(spec, out_dir, *, progress=None, figures: bool = True) -> dict:
+    """Run a tuning study (a :class:`TuneSpec`, a raw table or a file) into ``out_dir``:
+    ``tune.json``, ``tuned.toml`` (a configuration ``jaxfid simulate --config`` reads),
+    ``pareto.json`` with a Pareto study, and the figures (``docs/tune.md``)."""
+    import json
+
+    from .store import versions, write_json, write_text
+
+    if not isinstance(spec, TuneSpec):
+        spec = resolve_tune(load_tune(spec) if isinstance(spec, (str, Path)) else spec)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda s: None)
+    say(f"tune {spec.name!r}: {spec.metric} over {list(spec.names)} on {spec.seeds.size} seeds, limits "
+        + (", ".join(f"{lm.name} {lm.stat} <= {lm.value:g} {lm.unit}" for lm in spec.limits) or "none")
+        + f"; {spec.method}, {spec.iterations} iterations")
+    res = _tune_once(spec, spec.limits, spec.iterations, say)
+    chk = _check(spec, spec.start, res["x"], spec.limits, say)
+    tuned = apply_params(spec.base, chk["end"]["params"])
+    e0, e1 = chk["start"], chk["end"]
+    floor = e1["noise_floor"]
+    doc = {
+        "name": spec.name, "description": spec.description, "metric": spec.metric,
+        "parameters": {n: {"bounds": list(b), "start": spec.start[n], "end": chk["end"]["params"][n]}
+                       for n, b in spec.bounds.items()},
+        "limits": _limits_json(spec.limits),
+        "optimiser": {"method": spec.method, "learning_rate": spec.learning_rate, "iterations": spec.iterations,
+                      "backtracks": spec.backtracks, "tolerance": spec.tolerance,
+                      "feasibility": "derivative-free: each projected step bisected back until every limit holds on the "
+                                     "optimisation seeds (docs/tune.md)"},
+        "seeds": {"optimise": [int(spec.seeds[0]), int(spec.seeds[-1])],
+                  "check": [int(spec.check_seeds[0]), int(spec.check_seeds[-1])]},
+        "start_restored": res["restored"],
+        "iterates": res["iterates"],
+        "optimised": {"params": res["x"], "metric_on_optimisation_seeds": res["value"]},
+        "fresh_seeds": {"start": _point_json(e0), "end": _point_json(e1), "backtracked": chk["backtracked"],
+                        "improvement": e0["metric"] - e1["metric"],
+                        "improvement_over_three_noise_floors": None if floor is None else
+                        bool(e0["metric"] - e1["metric"] > 3 * floor),
+                        "active_limits": [n for n, v in e1["limits"].items() if v["value"] >= 0.9 * v["limit"]]},
+        "filters": {"start": _shorthand(spec.base), "end": _shorthand(tuned)},
+        "config": config_to_dict(tuned), "base_config": config_to_dict(spec.base), "versions": versions(),
+    }
+    paths = [write_text(out / "tuned.toml", config_to_toml(replace(tuned, name=f"{spec.name}_tuned")))]
+    paths.append(_save_arrays(spec, chk, out))
+    if spec.pareto is not None:
+        lm = next(x for x in spec.limits if x.name == spec.pareto["limit"])
+        doc["pareto_limit"] = {"name": lm.name, "stat": lm.stat, "unit": lm.unit, "values": spec.pareto["values"]}
+        doc["pareto"] = _pareto(spec, say)
+    _no_nan(doc)
+    paths.append(write_json(out / "tune.json", doc))
+    if figures:
+        from ..plots.tune import tune_figures
+
+        paths += tune_figures(out)
+    say(f"{spec.metric} on fresh seeds: {e0['metric']:.4f} -> {e1['metric']:.4f} (noise floor "
+        f"{'n/a' if floor is None else f'{floor:.4f}'}); filters " + json.dumps(doc["filters"]["end"]))
+    return {"doc": doc, "paths": paths, "spec": spec}
+
+
+def _save_arrays(spec: TuneSpec, chk: dict, out: Path) -> Path:
+    """``tune_arrays.npz`` for the figures: the ensemble HQSFs (start, end, their nominal) on
+    the fresh seeds, and time histories of the first two fresh seeds at the start and the end
+    (the tracked outputs, their desired trajectories, every platform excursion)."""
+    from ..estimate.hqsf import ensemble_hqsf
+    from .store import write_npz
+
+    arrays = {}
+    for tag in ("start", "end"):
+        e = chk[tag]
+        r = e["result"]
+        arrays["omega"] = np.asarray(r.omega)
+        arrays[f"hqsf_{tag}"] = ensemble_hqsf(r.C[0], r.U[0], weights=r.alive[0], axis=0)
+        arrays[f"hqsf_nominal_{tag}"] = ensemble_hqsf(r.C[1], r.U[1], weights=r.alive[1], axis=0)
+        rec = evaluate_point(spec, e["params"], spec.check_seeds[:2], records=True, limits=())["result"]
+        task = spec.base.task_model()
+        arrays["time"] = rec.records["time"]
+        for k, x in enumerate(task.tracked):
+            arrays[f"{tag}:{x}"] = rec.records[x][0, 0]
+            arrays[f"desired:{x}"] = rec.commands.desired()[:, k]
+        for k, v in rec.records.items():
+            if k.startswith("platform:"):
+                arrays[f"{tag}:{k}"] = v[0, 0]
+    arrays["axes"] = np.array([a.name for a in spec.base.task_model().metric_axes])
+    arrays["tracked"] = np.array(list(spec.base.task_model().tracked))
+    return write_npz(out / "tune_arrays.npz", arrays)
+
+
+def _pareto(spec: TuneSpec, say) -> list:
+    """The best metric for each value of the Pareto limit (the other limits as given)."""
+    ln = spec.pareto["limit"]
+    out = []
+    for v in spec.pareto["values"]:
+        lims = tuple(replace(lm, value=v) if lm.name == ln else lm for lm in spec.limits)
+        say(f"pareto: {ln} <= {v:g}")
+        r = _tune_once(spec, lims, spec.pareto["iterations"], say)
+        c = _check(spec, spec.start, r["x"], lims, say)
+        out.append({"limit": v, "params": c["end"]["params"], "metric": c["end"]["metric"],
+                    "noise_floor": c["end"]["noise_floor"], "limits": c["end"]["limits"],
+                    "feasible": c["end"]["feasible"], "filters": _shorthand(apply_params(spec.base, c["end"]["params"]))})
+    return out
+
+
+def _no_nan(doc, path="tune.json"):
+    """Refuse a non-finite number anywhere in ``doc`` (naming where)."""
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            _no_nan(v, f"{path}.{k}")
+    elif isinstance(doc, (list, tuple)):
+        for i, v in enumerate(doc):
+            _no_nan(v, f"{path}[{i}]")
+    elif isinstance(doc, float) and not math.isfinite(doc):
+        raise TuneError(f"{path}: non-finite value {doc!r}")
