@@ -583,6 +583,11 @@ class KernelStatic:
     welch : WelchSpec, optional
         also stream the Welch spectra of c and u_m per axis (issue 13; ``Reductions``
         fields ``welch_cu``, ``welch_cc``).  Without it the kernel's program is unchanged.
+    remat : bool
+        wrap each DFT block of the scan in ``jax.checkpoint`` (issue 16: reverse-mode
+        gradients then keep one carry per DFT block and recompute the block's periods on
+        the way back, instead of every period's residuals).  The forward numbers are the
+        same; off (the default), the program is unchanged.
     """
 
     lay: Layout
@@ -598,6 +603,7 @@ class KernelStatic:
     mesh: object = None
     cue_records: bool = False
     welch: WelchSpec | None = None
+    remat: bool = False
 
 
 def _cue_record_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -848,7 +854,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         nr = wsp.n_rect
         scan_xs = scan_xs + ((jnp.asarray(wp["bq"]), jnp.asarray(wp["bp"]), jnp.asarray(wp["count"])),)
         c0 = c0._replace(wz=(z(2, nr, nD, B), z(len(wsp.boundaries()) + 1, 2, nr, nD, B)))
-    cT, rec = jax.lax.scan(block_body, c0, scan_xs)
+    cT, rec = jax.lax.scan(jax.checkpoint(block_body) if st.remat else block_body, c0, scan_xs)
     red = cT.red
     wcu = wcc = None
     if wsp is not None:  # diverged seeds: zero, as the DFTs
@@ -940,7 +946,7 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
                   records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False,
-                  welch: WelchSpec | None = None) -> KernelStatic:
+                  welch: WelchSpec | None = None, remat: bool = False) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
     if cue_records and not records:
@@ -950,4 +956,4 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh, cue_records=bool(cue_records), welch=welch)
+                        mesh=mesh, cue_records=bool(cue_records), welch=welch, remat=bool(remat))

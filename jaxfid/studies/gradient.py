@@ -1,0 +1,412 @@
+"""Gradients of the fidelity metric with respect to a configuration's continuous simulator
+parameters (issue 16 item 1), seeds held fixed, from ``jax.jvp`` (forward mode) or
+``jax.vjp`` (reverse mode, ``jax.checkpoint`` per DFT block of the scan), never from finite
+differences.
+
+What is differentiated: the configuration's discrete system re-assembled in ``jnp`` from
+its parameters (:mod:`jaxfid.kernel.parametric`: each motion filter's gain, break frequency
+and damping, the cue noise variance per channel, the noise filter frequency), through the
+unchanged kernel (:func:`jaxfid.kernel.rollout.rollout`), to the ensemble ``metric``
+(:mod:`jaxfid.estimate.metric_jax`) or ``metric_paper``'s *mean* of the per-seed values
+(the median's gradient would be one seed's).  The nominal's HQSF (or, for
+``metric_paper``, its per-seed Welch HQSFs on the same seeds) does not depend on the
+simulator parameters and is computed once, by the numpy path (:func:`jaxfid.studies.engine.simulate`).
+The records used are those the numpy path uses: alive and not flagged by the simulated
+verdict's growth test (:func:`jaxfid.estimate.stability.simulated_verdict`), a piecewise
+constant choice held at the point.  Delays are whole steps: for ``del_m`` and ``del_v`` the
+metric's one-step forward and backward differences are reported instead (one run each way).
+
+The numpy path (Table 3) is untouched; at the configuration's own parameters this path's
+metric equals it to rounding (``tests/test_gradient.py``; the two expm differ in the last
+digits).  ``docs/gradients.md`` has the costs measured and the limits.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from ..config import SimConfig, whole_steps
+
+__all__ = ["GradientResult", "GradientProblem", "metric_and_gradient", "DELAY_PARAMETERS", "METRICS", "MODES"]
+
+DELAY_PARAMETERS = ("del_m", "del_v")
+METRICS = ("metric", "metric_paper")
+MODES = ("forward", "reverse")
+
+
+class GradientResult(NamedTuple):
+    """:func:`metric_and_gradient`'s result.
+
+    value : the metric at the point; grad : ``{param: d metric / d param}``; params : the
+    parameters' values at the point; delay_differences : ``{"del_m": (m(+1 step) - m,
+    m - m(-1 step)), ...}`` for the delays asked for (None for a side that does not exist:
+    a negative delay); per_axis : ``{axis: value}`` (``metric`` only); stable_seeds : the
+    records used; unstable_fraction : the simulated verdict's; timing : seconds.
+    """
+
+    value: float
+    grad: dict
+    params: dict
+    delay_differences: dict
+    metric: str = "metric"
+    mode: str = "forward"
+    seeds: tuple = ()
+    per_axis: dict | None = None
+    stable_seeds: int = 0
+    unstable_fraction: float = 0.0
+    timing: dict | None = None
+
+
+def _seeds(seeds) -> np.ndarray:
+    from .study import MAX_SEED
+
+    s = np.arange(int(seeds)) if np.ndim(seeds) == 0 else np.asarray(seeds, dtype=np.int64).ravel()
+    if s.size < 2:
+        raise ValueError(f"seeds: at least 2 are needed for the ensemble metric, got {s.size}")
+    if s.min() < 0 or s.max() >= MAX_SEED:
+        raise ValueError(f"seeds must lie in [0, {MAX_SEED}), got {s.min()}..{s.max()}")
+    return s
+
+
+class GradientProblem:
+    """Everything one configuration's metric and its derivatives need, built once: the
+    parametric system, the seeds' keys, the commands, the kernel's static part, the
+    nominal's HQSF.  :meth:`value`, :meth:`forward`, :meth:`reverse` at any parameter
+    values ``theta`` (``{name: value}``; missing names keep the configuration's)."""
+
+    def __init__(self, cfg: SimConfig, seeds, *, nominal: SimConfig | None = None, metric: str = "metric",
+                 omega=None, band=None, tile: int | None = -1, remat: bool = True, _nominal_arrays=None):
+        import jax
+        import jax.numpy as jnp
+
+        from ..discrete import commands_for
+        from ..estimate.metric import metric_grid
+        from ..kernel.parametric import build_parametric
+        from ..kernel.rollout import kernel_static, rollout, seed_keys, shared_inputs
+        from ..runtime import ensure_configured
+        from .engine import kernel_welch, seed_layout
+        from .study import _nominal_for, default_welch
+
+        ensure_configured()
+        if not isinstance(cfg, SimConfig):
+            raise ValueError(f"cfg: expected a SimConfig, got {type(cfg).__name__}")
+        if metric not in METRICS:
+            raise ValueError(f"metric: expected one of {METRICS}, got {metric!r}")
+        t0 = time.perf_counter()
+        self.cfg, self.metric = cfg, metric
+        self.seeds = _seeds(seeds)
+        task = cfg.task_model()
+        om_t, band_t = metric_grid(task)
+        self.omega = np.asarray(om_t if omega is None else omega, float)
+        self.band = tuple(band_t if band is None else band)
+        axes = tuple(a.name for a in task.metric_axes)
+        self.axes = axes
+        self.average = None if task.metric_average == axes else tuple(axes.index(a) for a in task.metric_average)
+        self.nominal = _nominal_for(cfg) if nominal is None else nominal
+        self.ps = build_parametric(cfg)
+        lay = self.ps.layout
+        from ..config import WelchOptions
+
+        self.welch = None
+        if metric == "metric_paper":
+            self.welch = default_welch(WelchOptions(), [cfg], explicit=True)
+        n = self.seeds.size
+        tile_, n_pad = seed_layout(n, 1, tile)
+        s = np.concatenate([self.seeds, np.repeat(self.seeds[-1:], n_pad - n)]) if n_pad > n else self.seeds
+        self._n, self._n_pad = n, n_pad
+        self._keys = seed_keys(s, lay.hold_channels)[None]
+        self._inp = shared_inputs(commands_for(cfg), cfg.dt, lay.period, jnp.float64)
+        self._sets = jnp.zeros(1, jnp.int32)
+        self._static = kernel_static(lay, self.ps.reference, omega=self.omega, dt=cfg.dt, bound=cfg.bound,
+                                     clip=cfg.clip, tile=tile_, mesh=None, remat=remat,
+                                     welch=kernel_welch(self.welch, cfg, self.band))
+        self._rollout = rollout
+        self._sysf = jax.jit(self.ps.system)
+        self._jit = {}  # (kind, names) -> jitted function: one compile each per problem
+        # the nominal, once (numpy path): its ensemble HQSF, or its per-seed Welch HQSFs
+        self._nom = self._nominal_reference() if _nominal_arrays is None else _nominal_arrays
+        self.timing = {"build_s": time.perf_counter() - t0}
+
+    # -- the nominal ---------------------------------------------------------------
+    def _nominal_reference(self) -> dict:
+        from ..estimate.hqsf import ensemble_hqsf
+        from ..estimate.paper_metric import welch_hqsf
+        from .engine import simulate
+
+        r = simulate([replace(self.nominal, name="nominal")], self.seeds, welch=self.welch)
+        out = {"alive": r.alive[0]}
+        if r.alive[0].sum() < 2:
+            raise ValueError(f"nominal: fewer than 2 of {self.seeds.size} seeds stay bounded")
+        out["hqsf"] = ensemble_hqsf(r.C[0], r.U[0], weights=r.alive[0], axis=0)
+        if self.welch is not None:
+            out["welch_omega"] = r.welch_omega
+            out["welch_hqsf"] = welch_hqsf(r.welch_cu[0], r.welch_cc[0], r.welch_omega, self.omega)
+        return out
+
+    # -- the differentiated function ----------------------------------------------
+    def _f(self, names):
+        """``x -> (outputs, (alive, env))``: the rollout at parameters ``dict(zip(names, x))``."""
+        n = self._n
+
+        def f(x):
+            sys = self._sysf({k: x[i] for i, k in enumerate(names)})
+            red, _ = self._rollout(self._static, sys, self._keys, self._inp, self._sets)
+            out = (red.dft[0, :n],) if self.welch is None else (red.dft[0, :n], red.welch_cu[0, :n], red.welch_cc[0, :n])
+            return out, (red.alive[0, :n], red.env[0, :n])
+
+        return f
+
+    def _mask(self, alive, env) -> tuple:
+        from ..estimate.stability import simulated_verdict
+
+        alive = np.asarray(alive)
+        sv = simulated_verdict(alive, np.asarray(env), self.cfg)
+        ok = alive & ~sv["diverged"]
+        if self.metric == "metric_paper":
+            ok = ok & self._nom["alive"]
+        if sv["unstable_fraction"] > 0.5 or ok.sum() < 2:
+            raise ValueError(f"{self.cfg.name}: {int((~ok).sum())} of {ok.size} seeds diverge (unstable fraction "
+                             f"{sv['unstable_fraction']:.2f}): the configuration is unstable here and its metric is "
+                             f"not defined (Table 3 leaves it empty); diverged seeds {self.seeds[~ok].tolist()[:20]}")
+        return ok, sv["unstable_fraction"]
+
+    def _metric_fn(self, ok):
+        """``outputs -> (metric, per_axis)`` in jnp with the records ``ok`` held."""
+        import jax.numpy as jnp
+
+        from ..estimate.metric_jax import axis_metric_jnp, ensemble_metric_jnp
+
+        if self.welch is None:
+            Hn = jnp.asarray(self._nom["hqsf"])
+            return lambda out: ensemble_metric_jnp(out[0], ok, Hn, self.omega, self.band, average=self.average)
+        from ..estimate.paper_metric import interp_matrix
+
+        P = jnp.asarray(interp_matrix(self._nom["welch_omega"], self.omega).T)
+        Hr = jnp.asarray(np.where(ok[:, None, None], self._nom["welch_hqsf"], 1.0))
+        w = jnp.asarray(ok, float)
+
+        def m(out):
+            cu, cc = out[1], out[2]  # (B, 2, nb, 2), (B, 2, nb)
+            good = jnp.asarray(ok)[:, None, None]
+            ccs = jnp.where(good, cc, 1.0)
+            h = jnp.sqrt(cu[..., 0] ** 2 + cu[..., 1] ** 2 + jnp.where(good, 0.0, 1.0)) / ccs
+            per = axis_metric_jnp(h @ P, Hr, self.omega, self.band)  # (B, 2)
+            per = per if self.average is None else per[:, np.asarray(self.average, int)]
+            v = jnp.sum(w * jnp.mean(per, axis=-1)) / jnp.sum(w)
+            return v, jnp.sum(w[:, None] * per, axis=0) / jnp.sum(w)
+
+        return m
+
+    def _theta(self, names, theta) -> np.ndarray:
+        from ..kernel.parametric import check_parameters
+
+        check_parameters(self.cfg, names)
+        vals = dict(self.ps.values)
+        for k, v in (theta or {}).items():
+            check_parameters(self.cfg, [k])
+            vals[k] = float(v)
+        return np.array([vals[k] for k in names], float)
+
+    def _finish(self, names, x, out, aux, metric_out, grads, mode, t0, seed_blame=None):
+        ok, uf = aux
+        v, per = metric_out
+        v = float(v)
+        if not math.isfinite(v):
+            raise ValueError(f"{self.cfg.name}: the metric is not finite ({v}) on seeds {self.seeds[ok].tolist()[:20]}")
+        grad = {}
+        for i, k in enumerate(names if len(grads) else ()):
+            g = float(grads[i])
+            if not math.isfinite(g):
+                bad = seed_blame(i) if seed_blame is not None else []
+                raise ValueError(f"{k}: the gradient is not finite ({g}); seeds with non-finite tangents: "
+                                 f"{bad if bad else 'none found (the metric reduction itself)'}")
+            grad[k] = g
+        per_axis = {a: float(p) for a, p in zip(self.axes, np.asarray(per))}
+        return GradientResult(v, grad, {k: float(x[i]) for i, k in enumerate(names)}, {}, self.metric, mode,
+                              tuple(int(s) for s in self.seeds), per_axis, int(ok.sum()), float(uf),
+                              {**self.timing, f"{mode}_s": time.perf_counter() - t0})
+
+    # -- public ----------------------------------------------------------------------
+    def value(self, theta: dict | None = None) -> GradientResult:
+        """The metric at ``theta`` (no derivative): one forward run (the jitted system,
+        then the kernel's own executable, shared by every problem of the same layout)."""
+        t0 = time.perf_counter()
+        names = tuple(sorted(theta or {}))
+        x = self._theta(names, theta)
+        full = dict(self.ps.values)
+        full.update({k: float(x[i]) for i, k in enumerate(names)})
+        sys = self._sysf({k: np.float64(v) for k, v in full.items()})  # one structure: one compile
+        return self._value_of(self._static, sys, names, x, t0)
+
+    def _value_of(self, static, sys, names, x, t0):
+        n = self._n
+        red, _ = self._rollout(static, sys, self._keys, self._inp, self._sets)
+        out = (red.dft[0, :n],) if self.welch is None else (red.dft[0, :n], red.welch_cu[0, :n], red.welch_cc[0, :n])
+        ok, uf = self._mask(red.alive[0, :n], red.env[0, :n])
+        mv = self._metric_fn(ok)(out)
+        return self._finish(names, x, out, (ok, uf), mv, [], "value", t0)
+
+    def _tangents(self, names, x, T):
+        import jax
+
+        key = ("forward", names)
+        if key not in self._jit:
+            f = self._f(names)
+
+            def fwd(x, T):
+                jv = lambda t: jax.jvp(f, (x,), (t,), has_aux=True)
+                return jax.vmap(jv, out_axes=(None, 0, None))(T)
+
+            self._jit[key] = jax.jit(fwd)
+        return self._jit[key](x, T)
+
+    def forward(self, names: Sequence[str], theta: dict | None = None) -> GradientResult:
+        """d metric / d each of ``names`` by forward mode: one ``jax.jvp`` per parameter,
+        batched (``vmap`` over the tangents: the primal is computed once)."""
+        import jax
+        import jax.numpy as jnp
+
+        t0 = time.perf_counter()
+        names = tuple(names)
+        x = self._theta(names, theta)
+        out, dout, (alive, env) = self._tangents(names, jnp.asarray(x), jnp.eye(len(names)))
+        ok, uf = self._mask(alive, env)
+        mfn = self._metric_fn(ok)
+        mv = mfn(out)
+        g_out = jax.grad(lambda o: mfn(o)[0])(out)
+        grads = [sum(float(jnp.sum(g * d[i])) for g, d in zip(g_out, dout)) for i in range(len(names))]
+
+        def blame(i):
+            fin = np.ones(self._n, bool)
+            for d in dout:
+                fin &= np.isfinite(np.asarray(d[i])).reshape(self._n, -1).all(axis=1)
+            return self.seeds[ok & ~fin].tolist()
+
+        return self._finish(names, x, out, (ok, uf), mv, grads, "forward", t0, blame)
+
+    def reverse(self, names: Sequence[str], theta: dict | None = None) -> GradientResult:
+        """The gradient by reverse mode: one ``jax.vjp`` (the forward run keeps one carry
+        per DFT block, ``jax.checkpoint``; the backward pass recomputes each block)."""
+        import jax
+        import jax.numpy as jnp
+
+        t0 = time.perf_counter()
+        names = tuple(names)
+        x = self._theta(names, theta)
+        key = ("reverse", names)
+        if key not in self._jit:
+            f = self._f(names)
+            self._jit[key] = (jax.jit(lambda x: jax.vjp(f, x, has_aux=True)), jax.jit(lambda vf, g: vf(g)))
+        fwd, bwd = self._jit[key]
+        out, vjp_fn, (alive, env) = fwd(jnp.asarray(x))
+        ok, uf = self._mask(alive, env)
+        mfn = self._metric_fn(ok)
+        mv = mfn(out)
+        g_out = jax.grad(lambda o: mfn(o)[0])(out)
+        (gx,) = bwd(vjp_fn, g_out)
+
+        def blame(i):  # only on a non-finite gradient: the tangents of that parameter, per seed
+            e = jnp.zeros((1, len(names))).at[0, i].set(1.0)
+            _, dout, _ = self._tangents(names, jnp.asarray(x), e)
+            fin = np.ones(self._n, bool)
+            for d in dout:
+                fin &= np.isfinite(np.asarray(d[0])).reshape(self._n, -1).all(axis=1)
+            return self.seeds[ok & ~fin].tolist()
+
+        return self._finish(names, x, out, (ok, uf), mv, np.asarray(gx), "reverse", t0, blame)
+
+    def delay_difference(self, name: str) -> tuple:
+        """``(m(+1 step) - m, m - m(-1 step))`` of delay ``name`` (``del_m``, ``del_v``): one
+        extra run each way (None for a side whose delay would be negative)."""
+        if name not in DELAY_PARAMETERS:
+            raise ValueError(f"delay: expected one of {DELAY_PARAMETERS}, got {name!r}")
+        cfg = self.cfg
+        if name == "del_m" and not any(self.ps.model.layout.wf_names[i].startswith("del_m.")
+                                       for i in range(self.ps.model.layout.n_wf)):
+            raise ValueError(f"del_m: the task {cfg.task!r} has no motion channels")
+        if name == "del_m" and cfg.motion == "static":
+            raise ValueError("del_m: static motion has no motion cue (W = 0): the motion delay does nothing")
+        import jax
+        import jax.numpy as jnp
+
+        from ..discrete import build_discrete, stack_systems
+        from ..kernel.rollout import kernel_static
+
+        v0 = getattr(cfg, name)
+        k0 = whole_steps(name, v0, cfg.dt)
+        res = []
+        for k in (k0, k0 + 1, k0 - 1):  # all three from the numpy build (the same expm)
+            if k < 0:
+                res.append(None)
+                continue
+            c = replace(cfg, **{name: k * cfg.dt})
+            lay, sy = stack_systems([build_discrete(c)])  # the numpy build: a delay is no parameter of it
+            sy = jax.tree_util.tree_map(lambda a: jnp.asarray(a), sy)
+            st = kernel_static(lay, sy, omega=self.omega, dt=c.dt, bound=c.bound, clip=c.clip, tile=self._static.tile,
+                               welch=self._static.welch)
+            res.append(self._value_of(st, sy, (), np.zeros(0), time.perf_counter()).value)
+        m0 = res[0]
+        up = None if res[1] is None else res[1] - m0
+        down = None if res[2] is None else m0 - res[2]
+        return up, down
+
+
+def metric_and_gradient(cfg: SimConfig, params: Sequence[str], seeds, *, nominal: SimConfig | None = None,
+                        metric: str = "metric", mode: str = "forward", omega=None, band=None,
+                        theta: dict | None = None, remat: bool = True) -> GradientResult:
+    """The fidelity metric of ``cfg`` against its nominal and its derivatives with respect
+    to ``params``, the seeds ``seeds`` (a count: 0..N-1, or an array) held fixed.
+
+    Parameters
+    ----------
+    cfg : SimConfig
+    params : sequence of str
+        ``motion_gain_<axis>``, ``motion_break_<axis>``, ``motion_zeta_<axis>`` (the task's
+        motion axes; filters of the Table 1 form), ``dvar_<channel>`` (the task's cue
+        channels), ``w_f``; and ``del_m``, ``del_v``: one-step differences
+        (``delay_differences``), not derivatives.  A parameter the configuration does not
+        have is refused (ValueError naming it and what the configuration has).
+    nominal : SimConfig, optional
+        the reference (default: the task's nominal configuration as the Table 3 study uses).
+    metric : {'metric', 'metric_paper'}
+        the ensemble metric, or the mean over seeds of ``metric_paper``'s per-seed values
+        (paired with the nominal's same seed).
+    mode : {'forward', 'reverse'}
+        ``jax.jvp`` per parameter (batched), or one ``jax.vjp`` with the scan checkpointed
+        per DFT block.
+    theta : dict, optional
+        evaluate at these parameter values instead of ``cfg``'s.
+
+    Returns
+    -------
+    GradientResult
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+    params = list(params)
+    if len(set(params)) != len(params):
+        raise ValueError(f"params: a parameter appears twice in {params}")
+    cont = [p for p in params if p not in DELAY_PARAMETERS]
+    dly = [p for p in params if p in DELAY_PARAMETERS]
+    from ..kernel.parametric import check_parameters
+
+    check_parameters(cfg, cont)
+    prob = GradientProblem(cfg, seeds, nominal=nominal, metric=metric, omega=omega, band=band,
+                           remat=remat and mode == "reverse")
+    if cont:
+        res = prob.forward(cont, theta) if mode == "forward" else prob.reverse(cont, theta)
+    else:
+        res = prob.value(theta)
+        res = res._replace(mode=mode)
+    if dly:
+        if theta:
+            raise ValueError("theta: delay differences are taken at the configuration's own parameters")
+        t0 = time.perf_counter()
+        dd = {d: prob.delay_difference(d) for d in dly}
+        res = res._replace(delay_differences=dd, timing={**res.timing, "delays_s": time.perf_counter() - t0})
+    return res
