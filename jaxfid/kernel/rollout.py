@@ -591,6 +591,11 @@ class KernelStatic:
         also reduce the platform excursions ``[x, u] @ Mplat`` of every step (issue 16 item
         2; ``Reductions`` fields ``plat_sq``, ``plat_max``; with ``records``, their records
         after the others).  Without it the kernel's program is unchanged.
+    remat : bool
+        wrap each DFT block of the scan in ``jax.checkpoint`` (issue 16: reverse-mode
+        gradients then keep one carry per DFT block and recompute the block's periods on
+        the way back, instead of every period's residuals).  The forward numbers are the
+        same; off (the default), the program is unchanged.
     """
 
     lay: Layout
@@ -607,6 +612,7 @@ class KernelStatic:
     cue_records: bool = False
     welch: WelchSpec | None = None
     platform: bool = False
+    remat: bool = False
 
 
 def _platform_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -894,7 +900,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         nr = wsp.n_rect
         scan_xs = scan_xs + ((jnp.asarray(wp["bq"]), jnp.asarray(wp["bp"]), jnp.asarray(wp["count"])),)
         c0 = c0._replace(wz=(z(2, nr, nD, B), z(len(wsp.boundaries()) + 1, 2, nr, nD, B)))
-    cT, rec = jax.lax.scan(block_body, c0, scan_xs)
+    cT, rec = jax.lax.scan(jax.checkpoint(block_body) if st.remat else block_body, c0, scan_xs)
     red = cT.red
     wcu = wcc = None
     if wsp is not None:  # diverged seeds: zero, as the DFTs
@@ -989,7 +995,7 @@ def rollout(static: KernelStatic, sys: DiscreteSystem, keys, inp: SharedInputs, 
 
 def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: float, clip: float,
                   records: bool = False, tile: int | None = None, mesh=None, cue_records: bool = False,
-                  welch: WelchSpec | None = None, platform: bool = False) -> KernelStatic:
+                  welch: WelchSpec | None = None, platform: bool = False, remat: bool = False) -> KernelStatic:
     """The :class:`KernelStatic` of a stacked system: the step block from the hold period,
     the delay groups from its delays."""
     if cue_records and not records:
@@ -999,4 +1005,5 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
     return KernelStatic(lay=lay, omega=tuple(float(w) for w in omega), dt=float(dt), bound=float(bound),
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
-                        mesh=mesh, cue_records=bool(cue_records), welch=welch, platform=bool(platform))
+                        mesh=mesh, cue_records=bool(cue_records), welch=welch, platform=bool(platform),
+                        remat=bool(remat))
