@@ -126,3 +126,17 @@ def test_limits_by_simulation_against_simulate():
     a = np.sqrt(np.mean(r.platform_rms[0][:, names.index("roll.angle")] ** 2))
     assert vals == {"vertical.displacement": pytest.approx(d, rel=1e-12), "roll.angle": pytest.approx(a, rel=1e-12)}
     assert ok == (d <= 2.0 and a <= 0.1)
+
+
+def test_cli_refuses_bad_input_before_work(tmp_path, capsys):
+    """``jaxfid tune``: a bad study is one line naming the key, exit 2, nothing written."""
+    from jaxfid.cli import main
+
+    p = tmp_path / "bad.toml"
+    p.write_text('name = "t"\nbase = 2\n[parameters]\nmotion_gain_vertical = [0.05, 1.0]\n'
+                 '[limits]\nvertical.displacement = -0.6\n')
+    out = tmp_path / "out"
+    assert main(["tune", str(p), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "limits.vertical.displacement: a platform limit must be > 0 (ft), got -0.6" in err
+    assert not out.exists()

@@ -485,6 +485,7 @@ def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "
     f, g = value_and_grad(to_x(z))
     caps = dict(caps or {})
     ok_z, v_z = feasible(to_x(z))
+    best = (z.copy(), f)  # the best feasible iterate (a step can raise the metric: it is then not kept)
 
     for it in range(iterations):
         gz = np.array([g[n] for n in names]) * scale  # d f / d z
@@ -507,6 +508,11 @@ def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "
                         if k not in slid:
                             slid.append(k)
         d = np.clip(z + d, 0.0, 1.0) - z
+        if slid and gz @ d >= 0:  # the slid step no longer descends (to first order): no step
+            iterates.append({"iteration": it, "x": to_x(z), "value": f, "gradient": dict(g), "step_fraction": 0.0,
+                             "slid_along": slid, "rejected": True})
+            say(f"  iteration {it}: metric {f:.4f}; the step slid along {slid} does not descend: not taken")
+            continue
         t, acc = 1.0, None
         for _ in range(backtracks + 1):
             zt = z + t * d
@@ -525,13 +531,17 @@ def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "
         moved = float(np.max(np.abs(acc - z)))
         z, v_z = acc, vt
         f, g = value_and_grad(to_x(z))
+        if f < best[1]:
+            best = (z.copy(), f)
         rec.update(next_x=to_x(z), next_value=f)
         iterates.append(rec)
         say(f"  iteration {it}: metric {rec['value']:.4f} -> {f:.4f}, step fraction {t:g}"
             + (f", sliding along {slid}" if slid else "") + ", " + ", ".join(f"{n} {v:.4g}" for n, v in to_x(z).items()))
         if moved < tolerance:
             break
-    return {"x": to_x(z), "value": f, "iterates": iterates, "start": dict(x0), "restored": restored}
+    last = {"x": to_x(z), "value": f}
+    return {"x": to_x(best[0]), "value": best[1], "last": last, "iterates": iterates, "start": dict(x0),
+            "restored": restored}
 
 
 def _corner(spec: TuneSpec) -> dict:
