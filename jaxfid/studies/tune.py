@@ -583,30 +583,37 @@ def _tune_once(spec: TuneSpec, limits, iterations: int, progress) -> dict:
     return res
 
 
-def _check(spec: TuneSpec, start: dict, end: dict, limits, progress) -> dict:
-    """The start and the tuned point on the fresh seeds; a tuned point violating a limit
-    there is bisected back towards the start (feasible there, else refused)."""
+def _check(spec: TuneSpec, start: dict, end: dict, limits, progress, anchor: dict | None = None) -> dict:
+    """The start and the tuned point on the fresh seeds.  A tuned point violating a limit
+    there is bisected back towards ``anchor`` (default the start: the feasible point the
+    descent started from) or, when the anchor violates a limit on the fresh seeds too,
+    towards the least-motion corner (refused if that violates one as well)."""
     say = progress or (lambda s: None)
     e0 = evaluate_point(spec, start, spec.check_seeds, limits=limits)
     e1 = evaluate_point(spec, end, spec.check_seeds, limits=limits)
     back = None
     if not e1["feasible"]:
-        if not e0["feasible"]:
-            say("  fresh seeds: neither the start nor the tuned point meets every limit")
-        else:
-            a, b = 0.0, 1.0  # x(t) = end + t (start - end)
-            best = e0
-            for _ in range(5):
-                t = 0.5 * (a + b)
-                x = {n: end[n] + t * (start[n] - end[n]) for n in end}
-                et = evaluate_point(spec, x, spec.check_seeds, limits=limits)
-                if et["feasible"]:
-                    b, best = t, et
-                else:
-                    a = t
-            back = {"fraction_towards_start": b, "point": best["params"]}
-            e1 = best
-            say(f"  fresh seeds: the tuned point violated a limit; moved {b:.3f} back towards the start")
+        anchor = dict(start if anchor is None else anchor)
+        ea = e0 if anchor == start else evaluate_point(spec, anchor, spec.check_seeds, limits=limits)
+        towards = "start" if anchor == start else "restored start"
+        if not ea["feasible"]:
+            anchor, towards = _corner(spec), "least-motion corner"
+            ea = evaluate_point(spec, anchor, spec.check_seeds, limits=limits)
+            if not ea["feasible"]:
+                raise TuneError(f"limits: on the fresh seeds even the least-motion corner {anchor} violates a limit "
+                                f"({ {k: v['value'] for k, v in ea['limits'].items()} })")
+        a, b, best = 0.0, 1.0, ea  # x(t) = end + t (anchor - end): t = b feasible
+        for _ in range(6):
+            t = 0.5 * (a + b)
+            x = {n: end[n] + t * (anchor[n] - end[n]) for n in end}
+            et = evaluate_point(spec, x, spec.check_seeds, limits=limits)
+            if et["feasible"]:
+                b, best = t, et
+            else:
+                a = t
+        back = {"towards": towards, "fraction": b, "point": best["params"]}
+        e1 = best
+        say(f"  fresh seeds: the tuned point violated a limit; moved {b:.3f} of the way back towards the {towards}")
     return {"start": e0, "end": e1, "backtracked": back}
 
 
@@ -631,7 +638,7 @@ def run_tune(spec, out_dir, *, progress=None, figures: bool = True) -> dict:
         + (", ".join(f"{lm.name} {lm.stat} <= {lm.value:g} {lm.unit}" for lm in spec.limits) or "none")
         + f"; {spec.method}, {spec.iterations} iterations")
     res = _tune_once(spec, spec.limits, spec.iterations, say)
-    chk = _check(spec, spec.start, res["x"], spec.limits, say)
+    chk = _check(spec, spec.start, res["x"], spec.limits, say, anchor=(res["restored"] or {}).get("point"))
     tuned = apply_params(spec.base, chk["end"]["params"])
     e0, e1 = chk["start"], chk["end"]
     floor = e1["noise_floor"]
@@ -710,7 +717,7 @@ def _pareto(spec: TuneSpec, say) -> list:
         lims = tuple(replace(lm, value=v) if lm.name == ln else lm for lm in spec.limits)
         say(f"pareto: {ln} <= {v:g}")
         r = _tune_once(spec, lims, spec.pareto["iterations"], say)
-        c = _check(spec, spec.start, r["x"], lims, say)
+        c = _check(spec, spec.start, r["x"], lims, say, anchor=(r["restored"] or {}).get("point"))
         out.append({"limit": v, "params": c["end"]["params"], "metric": c["end"]["metric"],
                     "noise_floor": c["end"]["noise_floor"], "limits": c["end"]["limits"],
                     "feasible": c["end"]["feasible"], "filters": _shorthand(apply_params(spec.base, c["end"]["params"]))})
