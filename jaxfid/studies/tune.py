@@ -501,18 +501,27 @@ def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "
                 _, vi = feasible(to_x(zi))
                 for k in near:
                     G[k][i] = (vi[k] - v_z[k]) / d[i]
-            for _ in range(len(near)):  # slide: remove the step's part that raises a nearly active limit
-                for k in near:
-                    if G[k] @ d > 0 and G[k] @ G[k] > 0:
-                        d = d - (G[k] @ d) / (G[k] @ G[k]) * G[k]
-                        if k not in slid:
-                            slid.append(k)
+
+            def slide(d):
+                out = []
+                for _ in range(len(near)):  # remove the step's part that raises a nearly active limit
+                    for k in near:
+                        if G[k] @ d > 0 and G[k] @ G[k] > 0:
+                            d = d - (G[k] @ d) / (G[k] @ G[k]) * G[k]
+                            if k not in out:
+                                out.append(k)
+                return np.clip(z + d, 0.0, 1.0) - z, out
+
+            d0 = d
+            d, slid = slide(d0)
+            if slid and gz @ d >= 0:  # the optimiser's slid step does not descend: the projected gradient
+                d, slid = slide(-gz * (np.linalg.norm(d0) / max(np.linalg.norm(gz), 1e-300)))
+                if gz @ d >= 0 or np.linalg.norm(d) < 1e-12:  # no descent along the active limits (KKT, to first order)
+                    iterates.append({"iteration": it, "x": to_x(z), "value": f, "gradient": dict(g), "step_fraction": 0.0,
+                                     "slid_along": slid, "stopped": "no descent direction along the active limits"})
+                    say(f"  iteration {it}: metric {f:.4f}; no descent direction along the active limits {slid}: stop")
+                    break
         d = np.clip(z + d, 0.0, 1.0) - z
-        if slid and gz @ d >= 0:  # the slid step no longer descends (to first order): no step
-            iterates.append({"iteration": it, "x": to_x(z), "value": f, "gradient": dict(g), "step_fraction": 0.0,
-                             "slid_along": slid, "rejected": True})
-            say(f"  iteration {it}: metric {f:.4f}; the step slid along {slid} does not descend: not taken")
-            continue
         t, acc = 1.0, None
         for _ in range(backtracks + 1):
             zt = z + t * d
