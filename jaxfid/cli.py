@@ -303,7 +303,11 @@ def cmd_tune(args) -> int:
     if have and not args.force:
         raise ValueError(f"--out {out}: holds results of a tuning run ({', '.join(have)}); pass --force to replace them")
     log = lambda s: print(s, file=sys.stderr, flush=True)
-    res = run_tune(spec, out, progress=log, figures=not args.no_figures)
+    res = run_tune(spec, out, progress=log)
+    if not args.no_figures:
+        from .plots.tune import tune_figures
+
+        res["paths"] += tune_figures(out)
     for p in res["paths"]:
         print(f"wrote {p}")
     return 0

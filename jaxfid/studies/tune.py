@@ -630,10 +630,11 @@ def _point_json(e: dict) -> dict:
     return {k: e[k] for k in ("params", "metric", "noise_floor", "limits", "feasible", "status")}
 
 
-def run_tune(spec, out_dir, *, progress=None, figures: bool = True) -> dict:
+def run_tune(spec, out_dir, *, progress=None) -> dict:
     """Run a tuning study (a :class:`TuneSpec`, a raw table or a file) into ``out_dir``:
-    ``tune.json``, ``tuned.toml`` (a configuration ``jaxfid simulate --config`` reads),
-    ``pareto.json`` with a Pareto study, and the figures (``docs/tune.md``)."""
+    ``tune.json`` (with the Pareto study when asked), ``tuned.toml`` (a configuration
+    ``jaxfid simulate --config`` reads), ``tune_arrays.npz`` (what the figures draw:
+    :func:`jaxfid.plots.tune.tune_figures`, ``docs/tune.md``)."""
     import json
 
     from .store import versions, write_json, write_text
@@ -681,10 +682,6 @@ def run_tune(spec, out_dir, *, progress=None, figures: bool = True) -> dict:
         doc["pareto"] = _pareto(spec, say)
     _no_nan(doc)
     paths.append(write_json(out / "tune.json", doc))
-    if figures:
-        from ..plots.tune import tune_figures
-
-        paths += tune_figures(out)
     say(f"{spec.metric} on fresh seeds: {e0['metric']:.4f} -> {e1['metric']:.4f} (noise floor "
         f"{'n/a' if floor is None else f'{floor:.4f}'}); filters " + json.dumps(doc["filters"]["end"]))
     return {"doc": doc, "paths": paths, "spec": spec}
