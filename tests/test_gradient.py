@@ -166,3 +166,29 @@ def test_refuses_bad_mode_metric_seeds():
         metric_and_gradient(CFG, ["w_f"], 1)
     with pytest.raises(ValueError, match="twice"):
         metric_and_gradient(CFG, ["w_f", "w_f"], 4)
+
+
+def test_metric_paper_mean_value_and_forward_against_differences():
+    """metric='metric_paper': the mean over seeds of the paired per-seed values equals the
+    numpy path's per-seed values' mean (jaxfid.estimate.paper_metric on evaluate()'s Welch
+    spectra; measured 3.4e-13 relative), and its jvp derivatives the central differences
+    (relative step 1e-4; measured 8e-10 and 3e-9)."""
+    from jaxfid.estimate.paper_metric import per_seed_paper_metric
+    from jaxfid.studies.gradient import GradientProblem
+    from jaxfid.studies.study import evaluate
+
+    cfg = replace(CFG, duration=20.0)  # two 10 s Welch segments
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = GradientProblem(cfg, SEEDS, metric="metric_paper")
+        _, r = evaluate(cfg, SEEDS)
+    v = per_seed_paper_metric(r.welch_cu[0], r.welch_cc[0], r.alive[0], r.welch_cu[1], r.welch_cc[1], r.alive[1],
+                              r.welch_omega, omega=r.omega)
+    names = ["motion_gain_vertical", "dvar_hdot_e"]
+    g = p.forward(names)
+    assert g.value == pytest.approx(np.nanmean(v), rel=1e-10)
+    for k in names:
+        x = p.ps.values[k]
+        h = 1e-4 * x
+        fd = (p.value({k: x + h}).value - p.value({k: x - h}).value) / (2 * h)
+        assert g.grad[k] == pytest.approx(fd, rel=1e-6), k

@@ -80,7 +80,8 @@ class GradientProblem:
     values ``theta`` (``{name: value}``; missing names keep the configuration's)."""
 
     def __init__(self, cfg: SimConfig, seeds, *, nominal: SimConfig | None = None, metric: str = "metric",
-                 omega=None, band=None, tile: int | None = -1, remat: bool = True, _nominal_arrays=None):
+                 omega=None, band=None, tile: int | None = -1, remat: bool = True, devices: int | None = None,
+                 _nominal_arrays=None):
         import jax
         import jax.numpy as jnp
 
@@ -89,6 +90,7 @@ class GradientProblem:
         from ..kernel.parametric import build_parametric
         from ..kernel.rollout import kernel_static, rollout, seed_keys, shared_inputs
         from ..runtime import ensure_configured
+        from ..kernel.sharding import put_replicated, put_seeds, seed_mesh
         from .engine import kernel_welch, seed_layout
         from .study import _nominal_for, default_welch
 
@@ -116,14 +118,16 @@ class GradientProblem:
         if metric == "metric_paper":
             self.welch = default_welch(WelchOptions(), [cfg], explicit=True)
         n = self.seeds.size
-        tile_, n_pad = seed_layout(n, 1, tile)
+        mesh = seed_mesh(devices)  # the seed axis over the host devices, as the engine's runs
+        self.devices = 1 if mesh is None else mesh.size
+        tile_, n_pad = seed_layout(n, self.devices, tile)
         s = np.concatenate([self.seeds, np.repeat(self.seeds[-1:], n_pad - n)]) if n_pad > n else self.seeds
         self._n, self._n_pad = n, n_pad
-        self._keys = seed_keys(s, lay.hold_channels)[None]
-        self._inp = shared_inputs(commands_for(cfg), cfg.dt, lay.period, jnp.float64)
+        self._keys = put_seeds(np.asarray(seed_keys(s, lay.hold_channels))[None], mesh)
+        self._inp = put_replicated(shared_inputs(commands_for(cfg), cfg.dt, lay.period, jnp.float64), mesh)
         self._sets = jnp.zeros(1, jnp.int32)
         self._static = kernel_static(lay, self.ps.reference, omega=self.omega, dt=cfg.dt, bound=cfg.bound,
-                                     clip=cfg.clip, tile=tile_, mesh=None, remat=remat,
+                                     clip=cfg.clip, tile=tile_, mesh=mesh, remat=remat,
                                      welch=kernel_welch(self.welch, cfg, self.band))
         self._rollout = rollout
         self._sysf = jax.jit(self.ps.system)
@@ -138,7 +142,7 @@ class GradientProblem:
         from ..estimate.paper_metric import welch_hqsf
         from .engine import simulate
 
-        r = simulate([replace(self.nominal, name="nominal")], self.seeds, welch=self.welch)
+        r = simulate([replace(self.nominal, name="nominal")], self.seeds, welch=self.welch, devices=self.devices)
         out = {"alive": r.alive[0]}
         if r.alive[0].sum() < 2:
             raise ValueError(f"nominal: fewer than 2 of {self.seeds.size} seeds stay bounded")
@@ -348,7 +352,7 @@ class GradientProblem:
             lay, sy = stack_systems([build_discrete(c)])  # the numpy build: a delay is no parameter of it
             sy = jax.tree_util.tree_map(lambda a: jnp.asarray(a), sy)
             st = kernel_static(lay, sy, omega=self.omega, dt=c.dt, bound=c.bound, clip=c.clip, tile=self._static.tile,
-                               welch=self._static.welch)
+                               mesh=self._static.mesh, welch=self._static.welch)
             res.append(self._value_of(st, sy, (), np.zeros(0), time.perf_counter()).value)
         m0 = res[0]
         up = None if res[1] is None else res[1] - m0
