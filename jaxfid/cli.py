@@ -183,6 +183,71 @@ def cmd_simulate(args) -> int:
     print(f"wrote {out / 'summary.json'}" + (f" and {out / 'records.npz'}" if args.records else ""))
     return 0
 
+def cmd_gradient(args) -> int:
+    """The fidelity metric of one configuration and its derivatives with respect to its
+    continuous simulator parameters (issue 16, ``docs/gradients.md``): a table and
+    ``gradient.json``."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from .config import config_to_dict, load_config
+    from .kernel.parametric import parameter_names
+    from .studies.gradient import DELAY_PARAMETERS, metric_and_gradient
+    from .studies.store import check_out_dir, versions, write_json
+    from .task.motion import check_overrides
+
+    if (args.config is None) == (args.preset is None):
+        raise ValueError("give exactly one of --config CFG.toml and --preset N (a Table 3 name: nominal, 1..13)")
+    src = args.config if args.config is not None else args.preset
+    cfg = load_config(src)
+    if args.task is not None:
+        cfg = replace(cfg, task=args.task)
+    check_overrides(cfg.task_model(), cfg.motion, cfg.motion_overrides, where=str(src))
+    if args.seeds < 2:
+        raise ValueError(f"--seeds must be >= 2 (the ensemble metric needs two), got {args.seeds}")
+    params = [p.strip() for p in args.params.split(",") if p.strip()] if args.params else list(parameter_names(cfg))
+    if not params:
+        raise ValueError(f"--params: the configuration {cfg.name!r} has no continuous simulator parameter "
+                         f"(motion {cfg.motion!r}, cues {cfg.cues}); give delays (del_m, del_v) explicitly")
+    out = check_out_dir(args.out)
+    seeds = np.arange(args.seeds)
+    settings = {"config": config_to_dict(cfg), "seeds": seeds.tolist(), "params": params, "mode": args.mode,
+                "metric": args.metric}
+    _refuse_other_settings(out / "gradient.json", settings, args.force, ("gradient.json",))
+    r = metric_and_gradient(cfg, params, seeds, metric=args.metric, mode=args.mode, devices=args.devices)
+    rows = []
+    for p in params:
+        if p in DELAY_PARAMETERS:
+            up, down = r.delay_differences[p]
+            rows.append({"parameter": p, "value": float(getattr(cfg, p)), "kind": "one-step differences",
+                         "step_s": cfg.dt, "forward_difference": up, "backward_difference": down})
+        else:
+            g, v = r.grad[p], r.params[p]
+            rows.append({"parameter": p, "value": v, "kind": "derivative", "d_metric_d_param": g,
+                         "scaled_sensitivity": v * g})
+    f = lambda x: "-" if x is None else f"{x:+.4e}"
+    print(f"{cfg.name}: {args.metric} = {r.value:.6f} on {r.stable_seeds} of {seeds.size} seeds ({args.mode} mode, "
+          f"{r.timing.get(args.mode + '_s', 0.0):.1f} s)")
+    print(f"{'parameter':24s} {'value':>12s} {'d metric/d param':>17s} {'value*grad':>12s}")
+    for row in rows:
+        if row["kind"] == "derivative":
+            print(f"{row['parameter']:24s} {row['value']:12.6g} {f(row['d_metric_d_param']):>17s} "
+                  f"{f(row['scaled_sensitivity']):>12s}")
+        else:
+            print(f"{row['parameter']:24s} {row['value']:12.6g}  one step ({cfg.dt:g} s): m(+1)-m "
+                  f"{f(row['forward_difference'])}, m-m(-1) {f(row['backward_difference'])}")
+    write_json(out / "gradient.json", {
+        **settings, "value": r.value, "per_axis": r.per_axis, "stable_seeds": r.stable_seeds,
+        "unstable_fraction": r.unstable_fraction, "rows": rows, "grad": r.grad, "params_at": r.params,
+        "delay_differences": {k: list(v) for k, v in r.delay_differences.items()},
+        "nominal": "the Table 3 nominal simulator with this configuration's pilot-side and run settings, on the "
+                   "same seeds (held fixed)",
+        "timing": r.timing, "versions": versions()})
+    print(f"wrote {out / 'gradient.json'}")
+    return 0
+
+
 def cmd_reproduce(args) -> int:
     from .studies.engine import memory_note
     from .studies.table3 import format_table3, nominal_records, reproduce, table3_study, write_nominal_records
@@ -508,6 +573,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--devices", type=_devices, default=None, help="host devices to shard seeds over (default: one per core)")
     p.set_defaults(func=cmd_simulate)
+    p = add("gradient", "the metric's derivatives with respect to a configuration's simulator parameters (jvp/vjp)")
+    p.add_argument("--config", default=None, help="a configuration TOML file (or a Table 3 name)")
+    p.add_argument("--preset", default=None, help="a Table 3 configuration: nominal, 1..13")
+    p.add_argument("--task", default=None, metavar="NAME_OR_FILE", help="fly this task instead of the configuration's")
+    p.add_argument("--params", default=None,
+                   help="comma-separated: motion_gain_<axis>, motion_break_<axis>, motion_zeta_<axis>, dvar_<channel>, "
+                        "w_f, and del_m, del_v (one-step differences); default every continuous one the "
+                        "configuration has")
+    p.add_argument("--seeds", type=int, default=16, help="seeds 0..N-1, held fixed")
+    p.add_argument("--mode", choices=("forward", "reverse"), default="forward",
+                   help="forward: one jvp per parameter (batched); reverse: one vjp, the scan checkpointed per DFT block")
+    p.add_argument("--metric", choices=("metric", "metric_paper"), default="metric",
+                   help="the ensemble metric, or the mean of metric_paper's per-seed values")
+    p.add_argument("--out", required=True, help="output directory (gradient.json)")
+    p.add_argument("--force", action="store_true", help="replace results of other settings in --out")
+    p.add_argument("--devices", type=_devices, default=None, help="host devices to shard seeds over (default: one per core)")
+    p.set_defaults(func=cmd_gradient)
     p = add("reproduce", "Table 3 reproduction (the main job)")
     p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per configuration")
     p.add_argument("--out", default="results/table3", help="output directory (rerun with the same one to continue)")

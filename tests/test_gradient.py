@@ -192,3 +192,16 @@ def test_metric_paper_mean_value_and_forward_against_differences():
         h = 1e-4 * x
         fd = (p.value({k: x + h}).value - p.value({k: x - h}).value) / (2 * h)
         assert g.grad[k] == pytest.approx(fd, rel=1e-6), k
+
+
+def test_cli_gradient_refuses_bad_input(tmp_path, capsys):
+    """``jaxfid gradient``: one of --config/--preset; a parameter the configuration lacks is
+    named (before any simulation)."""
+    from jaxfid.cli import main
+
+    assert main(["gradient", "--preset", "2", "--config", "2", "--out", str(tmp_path)]) == 2
+    assert "exactly one of --config" in capsys.readouterr().err
+    assert main(["gradient", "--preset", "2", "--params", "motion_zeta_roll", "--out", str(tmp_path)]) == 2
+    assert "motion_zeta_roll: the roll filter '0.25(0)/(0.81)' is first order" in capsys.readouterr().err
+    assert main(["gradient", "--preset", "nominal", "--params", "motion_gain_vertical", "--out", str(tmp_path)]) == 2
+    assert "motion_gain_vertical" in capsys.readouterr().err

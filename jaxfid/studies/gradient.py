@@ -362,7 +362,7 @@ class GradientProblem:
 
 def metric_and_gradient(cfg: SimConfig, params: Sequence[str], seeds, *, nominal: SimConfig | None = None,
                         metric: str = "metric", mode: str = "forward", omega=None, band=None,
-                        theta: dict | None = None, remat: bool = True) -> GradientResult:
+                        theta: dict | None = None, remat: bool = True, devices: int | None = None) -> GradientResult:
     """The fidelity metric of ``cfg`` against its nominal and its derivatives with respect
     to ``params``, the seeds ``seeds`` (a count: 0..N-1, or an array) held fixed.
 
@@ -385,6 +385,11 @@ def metric_and_gradient(cfg: SimConfig, params: Sequence[str], seeds, *, nominal
         per DFT block.
     theta : dict, optional
         evaluate at these parameter values instead of ``cfg``'s.
+    remat : bool
+        reverse mode: checkpoint the scan per DFT block (default; off keeps every
+        period's residuals).
+    devices : int, optional
+        host devices to shard the seeds over (default: every local device).
 
     Returns
     -------
@@ -401,7 +406,7 @@ def metric_and_gradient(cfg: SimConfig, params: Sequence[str], seeds, *, nominal
 
     check_parameters(cfg, cont)
     prob = GradientProblem(cfg, seeds, nominal=nominal, metric=metric, omega=omega, band=band,
-                           remat=remat and mode == "reverse")
+                           remat=remat and mode == "reverse", devices=devices)
     if cont:
         res = prob.forward(cont, theta) if mode == "forward" else prob.reverse(cont, theta)
     else:
