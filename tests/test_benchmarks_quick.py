@@ -15,6 +15,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.mark.parametrize("script,keys", [
     ("rollout.py", {"traj_steps_per_s", "numpy_ratio", "naive_ratio", "roofline_fraction", "dtype", "seeds"}),
     ("table3.py", {"wall_s", "compile_s", "peak_rss_mb", "seeds"}),
+    ("gradient.py", {"forward_ratio", "reverse_ratio", "peak_rss_mb_forward", "peak_rss_mb_reverse", "seeds"}),
 ])
 def test_benchmark_quick_ends_with_json(script, keys):
     env = dict(os.environ)
