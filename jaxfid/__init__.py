@@ -13,6 +13,7 @@ used)::
     print(summary.status, summary.metric, summary.metric_mean, summary.metric_ci_low, summary.metric_ci_high)
     jaxfid.reproduce("results/table3", seeds=128)        # Table 3, resumable, with its files
     jaxfid.run_study("delays", "results/sweep_delm_delv")  # a built-in study or a TOML file
+    g = jaxfid.metric_and_gradient(cfg, ["motion_gain_vertical", "w_f"], seeds=16)  # d metric / d parameter (jvp)
 
 Layers, data flowing one way (``README.md``, Layout): :mod:`jaxfid.model` ->
 :mod:`jaxfid.task` -> :mod:`jaxfid.config` -> :mod:`jaxfid.runtime` -> :mod:`jaxfid.discrete` ->
@@ -44,6 +45,8 @@ _FRONT_DOOR = {
     "load_study": ("jaxfid.studies.study", "as_study"),
     "run_study": ("jaxfid.studies.study", "run_study"),
     "reproduce": ("jaxfid.studies.table3", "reproduce"),
+    "metric_and_gradient": ("jaxfid.studies.gradient", "metric_and_gradient"),
+    "GradientResult": ("jaxfid.studies.gradient", "GradientResult"),
 }
 
 __all__ = ["__version__", *_FRONT_DOOR]

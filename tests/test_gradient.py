@@ -125,6 +125,14 @@ def test_reverse_equals_forward(problem, forward):
         assert r.grad[k] == pytest.approx(forward.grad[k], rel=1e-8), k
 
 
+def test_non_finite_gradient_names_parameter_and_seeds(problem, forward):
+    """At dvar = 0 the reparametrised noise sqrt(dvar/kappa) clip(z) has an infinite
+    derivative: an error naming the parameter and the seeds, never a NaN in the result."""
+    with pytest.raises(ValueError, match=r"dvar_phi_e: the gradient is not finite .* seeds with non-finite tangents: "
+                                         r"\[0, 1, 2, 3\]"):
+        problem.forward(PARAMS, {"dvar_phi_e": 0.0})
+
+
 def test_delay_differences_against_numpy_path(problem):
     """del_v's one-step differences are differences of the numpy path's metric."""
     from jaxfid.studies.study import evaluate
