@@ -126,11 +126,22 @@ def test_reverse_equals_forward(problem, forward):
 
 
 def test_non_finite_gradient_names_parameter_and_seeds(problem, forward):
-    """At dvar = 0 the reparametrised noise sqrt(dvar/kappa) clip(z) has an infinite
-    derivative: an error naming the parameter and the seeds, never a NaN in the result."""
-    with pytest.raises(ValueError, match=r"dvar_phi_e: the gradient is not finite .* seeds with non-finite tangents: "
-                                         r"\[0, 1, 2, 3\]"):
+    """A non-finite gradient is an error naming each such parameter and the seeds whose
+    tangents are not finite, never a NaN in the result; dvar = 0 (sqrt(dvar) has an
+    infinite derivative there) is refused before any run."""
+    with pytest.raises(ValueError, match=r"dvar_phi_e = 0.0: the cue noise scales with sqrt\(dvar\)"):
         problem.forward(PARAMS, {"dvar_phi_e": 0.0})
+    import jax.numpy as jnp
+
+    x = np.array([problem.ps.values[k] for k in PARAMS])
+    out, _, (alive, env) = problem._tangents(tuple(PARAMS), jnp.asarray(x), jnp.eye(len(PARAMS)))
+    ok, uf = problem._mask(alive, env)
+    grads = list(forward.grad.values())
+    grads[3] = float("nan")
+    with pytest.raises(ValueError, match=r"^dvar_phi_e: the gradient is not finite \(nan\); seeds with non-finite "
+                                         r"tangents: \[1, 3\]$"):
+        problem._finish(tuple(PARAMS), x, out, (ok, uf), (forward.value, np.zeros(2)), grads, "forward", 0.0,
+                        lambda i: [1, 3] if i == 3 else [])
 
 
 def test_delay_differences_against_numpy_path(problem):

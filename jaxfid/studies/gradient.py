@@ -214,6 +214,10 @@ class GradientProblem:
         for k, v in (theta or {}).items():
             check_parameters(self.cfg, [k])
             vals[k] = float(v)
+        for k in names:
+            if k.startswith("dvar_") and not vals[k] > 0:
+                raise ValueError(f"{k} = {vals[k]!r}: the cue noise scales with sqrt(dvar), whose derivative is infinite "
+                                 f"at 0; differentiate at dvar > 0 (or in log(dvar), as the calibration fits it)")
         return np.array([vals[k] for k in names], float)
 
     def _finish(self, names, x, out, aux, metric_out, grads, mode, t0, seed_blame=None):
@@ -222,14 +226,13 @@ class GradientProblem:
         v = float(v)
         if not math.isfinite(v):
             raise ValueError(f"{self.cfg.name}: the metric is not finite ({v}) on seeds {self.seeds[ok].tolist()[:20]}")
-        grad = {}
-        for i, k in enumerate(names if len(grads) else ()):
-            g = float(grads[i])
-            if not math.isfinite(g):
-                bad = seed_blame(i) if seed_blame is not None else []
-                raise ValueError(f"{k}: the gradient is not finite ({g}); seeds with non-finite tangents: "
-                                 f"{bad if bad else 'none found (the metric reduction itself)'}")
-            grad[k] = g
+        grad = {k: float(grads[i]) for i, k in enumerate(names if len(grads) else ())}
+        bad = [k for k, g in grad.items() if not math.isfinite(g)]
+        if bad:
+            seeds = {k: (seed_blame(names.index(k)) if seed_blame is not None else []) for k in bad}
+            raise ValueError("; ".join(f"{k}: the gradient is not finite ({grad[k]}); seeds with non-finite tangents: "
+                                       f"{seeds[k] if seeds[k] else 'none found (the metric reduction itself)'}"
+                                       for k in bad))
         per_axis = {a: float(p) for a, p in zip(self.axes, np.asarray(per))}
         return GradientResult(v, grad, {k: float(x[i]) for i, k in enumerate(names)}, {}, self.metric, mode,
                               tuple(int(s) for s in self.seeds), per_axis, int(ok.sum()), float(uf),
