@@ -125,6 +125,25 @@ def test_reverse_equals_forward(problem, forward):
         assert r.grad[k] == pytest.approx(forward.grad[k], rel=1e-8), k
 
 
+def test_non_finite_gradient_names_parameter_and_seeds(problem, forward):
+    """A non-finite gradient is an error naming each such parameter and the seeds whose
+    tangents are not finite, never a NaN in the result; dvar = 0 (sqrt(dvar) has an
+    infinite derivative there) is refused before any run."""
+    with pytest.raises(ValueError, match=r"dvar_phi_e = 0.0: the cue noise scales with sqrt\(dvar\)"):
+        problem.forward(PARAMS, {"dvar_phi_e": 0.0})
+    import jax.numpy as jnp
+
+    x = np.array([problem.ps.values[k] for k in PARAMS])
+    out, _, (alive, env) = problem._tangents(tuple(PARAMS), jnp.asarray(x), jnp.eye(len(PARAMS)))
+    ok, uf = problem._mask(alive, env)
+    grads = list(forward.grad.values())
+    grads[3] = float("nan")
+    with pytest.raises(ValueError, match=r"^dvar_phi_e: the gradient is not finite \(nan\); seeds with non-finite "
+                                         r"tangents: \[1, 3\]$"):
+        problem._finish(tuple(PARAMS), x, out, (ok, uf), (forward.value, np.zeros(2)), grads, "forward", 0.0,
+                        lambda i: [1, 3] if i == 3 else [])
+
+
 def test_delay_differences_against_numpy_path(problem):
     """del_v's one-step differences are differences of the numpy path's metric."""
     from jaxfid.studies.study import evaluate
@@ -166,3 +185,42 @@ def test_refuses_bad_mode_metric_seeds():
         metric_and_gradient(CFG, ["w_f"], 1)
     with pytest.raises(ValueError, match="twice"):
         metric_and_gradient(CFG, ["w_f", "w_f"], 4)
+
+
+def test_metric_paper_mean_value_and_forward_against_differences():
+    """metric='metric_paper': the mean over seeds of the paired per-seed values equals the
+    numpy path's per-seed values' mean (jaxfid.estimate.paper_metric on evaluate()'s Welch
+    spectra; measured 3.4e-13 relative), and its jvp derivatives the central differences
+    (relative step 1e-4; measured 8e-10 and 3e-9)."""
+    from jaxfid.estimate.paper_metric import per_seed_paper_metric
+    from jaxfid.studies.gradient import GradientProblem
+    from jaxfid.studies.study import evaluate
+
+    cfg = replace(CFG, duration=20.0)  # two 10 s Welch segments
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = GradientProblem(cfg, SEEDS, metric="metric_paper")
+        _, r = evaluate(cfg, SEEDS)
+    v = per_seed_paper_metric(r.welch_cu[0], r.welch_cc[0], r.alive[0], r.welch_cu[1], r.welch_cc[1], r.alive[1],
+                              r.welch_omega, omega=r.omega)
+    names = ["motion_gain_vertical", "dvar_hdot_e"]
+    g = p.forward(names)
+    assert g.value == pytest.approx(np.nanmean(v), rel=1e-10)
+    for k in names:
+        x = p.ps.values[k]
+        h = 1e-4 * x
+        fd = (p.value({k: x + h}).value - p.value({k: x - h}).value) / (2 * h)
+        assert g.grad[k] == pytest.approx(fd, rel=1e-6), k
+
+
+def test_cli_gradient_refuses_bad_input(tmp_path, capsys):
+    """``jaxfid gradient``: one of --config/--preset; a parameter the configuration lacks is
+    named (before any simulation)."""
+    from jaxfid.cli import main
+
+    assert main(["gradient", "--preset", "2", "--config", "2", "--out", str(tmp_path)]) == 2
+    assert "exactly one of --config" in capsys.readouterr().err
+    assert main(["gradient", "--preset", "2", "--params", "motion_zeta_roll", "--out", str(tmp_path)]) == 2
+    assert "motion_zeta_roll: the roll filter '0.25(0)/(0.81)' is first order" in capsys.readouterr().err
+    assert main(["gradient", "--preset", "nominal", "--params", "motion_gain_vertical", "--out", str(tmp_path)]) == 2
+    assert "motion_gain_vertical" in capsys.readouterr().err
