@@ -401,10 +401,8 @@ def _gradient(spec: TuneSpec, params: dict, seeds) -> tuple:
     """(metric, {param: d metric / d param}) from the differentiable kernel (issue 16 item 1:
     :class:`jaxfid.studies.gradient.GradientProblem`, built once per seed set, forward
     mode), the seeds held fixed; refuses a non-finite gradient naming the parameter and seeds."""
-    try:
-        from .gradient import GradientProblem
-    except ImportError:
-        raise TuneError("tune: the gradient API (jaxfid.studies.gradient, issue 16 item 1) is not in this tree") from None
+    from .gradient import GradientProblem
+
     key = (spec.name, spec.base, spec.metric, tuple(int(x) for x in seeds))
     if key not in _PROBLEMS:
         _PROBLEMS.clear()
