@@ -8,7 +8,7 @@ from jaxfid.config import WelchOptions, table3_config, validate_pairing
 from jaxfid.estimate.metric import bootstrap_ci
 from jaxfid.estimate.paper_metric import PAPER_KEYS, metric_paper, metric_paper_from_result
 from jaxfid.kernel import sharding
-from jaxfid.studies.engine import REDUCTION_FIELDS, WELCH_FIELDS, execute, Chunk, simulate
+from jaxfid.studies.engine import PLATFORM_FIELDS, REDUCTION_FIELDS, WELCH_FIELDS, execute, Chunk, simulate
 
 AXES = (("phi_c", "u_m_roll"), ("hdot_c", "u_m_heave"))
 
@@ -82,8 +82,9 @@ def test_existing_reductions_bit_identical_with_welch_on_and_off(pair_run, tile,
     assert not any(f in off for f in WELCH_FIELDS)
     for on in got.values():
         assert all(f in on for f in WELCH_FIELDS)
+        assert not any(f in on or f in off for f in PLATFORM_FIELDS)  # opt-in, off here
         for f in REDUCTION_FIELDS:
-            if f not in WELCH_FIELDS:
+            if f not in WELCH_FIELDS + PLATFORM_FIELDS:
                 assert off[f].dtype == on[f].dtype and np.array_equal(off[f], on[f]), f
 
 
