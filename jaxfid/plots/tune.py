@@ -32,6 +32,11 @@ def tune_figures(out_dir) -> list[Path]:
     z = np.load(out / "tune_arrays.npz")
     paths = []
     fs = doc["fresh_seeds"]
+    sd = doc["seeds"]
+    n_opt, n_chk = sd["optimise"][1] - sd["optimise"][0] + 1, sd["check"][1] - sd["check"][0] + 1
+    dur = doc["config"].get("duration")
+    # every figure states its seeds and run length (issue 14 item 6)
+    runs = f"{n_chk} fresh seeds {sd['check'][0]}-{sd['check'][1]}, optimised on {n_opt}, {dur:g} s runs"
     lab = {t: f"{t} ({doc['metric']} {fs[t]['metric']:.3f})" for t in ("start", "end")}
     axes = [str(a) for a in z["axes"]]
     fig, ax = plt.subplots(1, len(axes), figsize=(5 * len(axes), 4), squeeze=False)
@@ -44,7 +49,7 @@ def tune_figures(out_dir) -> list[Path]:
         h.set_ylabel(f"HQSF |U_M/C|, {a}")
         h.grid(True, which="both", alpha=0.3)
         h.legend(fontsize=8)
-    fig.suptitle(f"{doc['name']}: ensemble HQSF on the fresh seeds, before and after tuning")
+    fig.suptitle(f"{doc['name']}: ensemble HQSF before and after tuning\n({runs})", fontsize=11)
     fig.tight_layout()
     p = out / "tune_hqsf.png"
     fig.savefig(p, dpi=110)
@@ -75,7 +80,7 @@ def tune_figures(out_dir) -> list[Path]:
         h.set_ylabel(f"{lm['name']}\n{lm['unit']}")
         h.legend(fontsize=7, loc="upper right")
     ax[-1, 0].set_xlabel("t, s")
-    fig.suptitle(f"{doc['name']}: one fresh seed before and after tuning")
+    fig.suptitle(f"{doc['name']}: one fresh seed before and after tuning ({dur:g} s run)")
     fig.tight_layout()
     p = out / "tune_time.png"
     fig.savefig(p, dpi=110)
@@ -87,6 +92,7 @@ def tune_figures(out_dir) -> list[Path]:
     h.plot([i["iteration"] for i in its], [i["value"] for i in its], "o-")
     h.set_xlabel("iteration")
     h.set_ylabel(f"{doc['metric']} (optimisation seeds)")
+    h.set_title(f"{doc['name']}: the descent ({n_opt} seeds, {dur:g} s runs)", fontsize=10)
     h.grid(True, alpha=0.3)
     fig.tight_layout()
     p = out / "tune_progress.png"
@@ -107,7 +113,7 @@ def tune_figures(out_dir) -> list[Path]:
         h.set_ylabel(doc["metric"])
         h.grid(True, alpha=0.3)
         h.legend(fontsize=8)
-        fig.suptitle(f"{doc['name']}: Pareto front, fidelity against platform limit")
+        fig.suptitle(f"{doc['name']}: Pareto front, fidelity against platform limit\n({runs})", fontsize=10)
         fig.tight_layout()
         p = out / "tune_pareto.png"
         fig.savefig(p, dpi=110)
