@@ -42,7 +42,7 @@ from dataclasses import replace
 
 __all__ = ["OUT_SIGNALS", "EXT_SIGNALS", "Layout", "DiscreteSystem", "DiscreteModel", "build_discrete",
            "config_gains", "network_for", "stack_systems", "step_structure", "zoh", "commands_for", "Problem", "prepare",
-           "same_layout_fields", "cue_record_signals"]
+           "same_layout_fields", "cue_record_signals", "core_input_order"]
 
 #: Signals the rollout reads every step (reductions and records).
 OUT_SIGNALS = ("phi_c", "hdot_c", "u_m_roll", "u_m_heave", "y", "h", "phi", "delta_A", "delta_C", "phi_e", "hdot_e")
@@ -241,6 +241,21 @@ class DiscreteModel:
         return DiscreteSystem(M, tuple(Mh), self.n_wf.copy(), self.n_rf.copy(), self.dvar.copy(), Cwp, Mrec, Mplat)
 
 
+def core_input_order(core, net, externals) -> tuple:
+    """The ports of ``core`` (of the network ``net``) in the fixed input order (module
+    docstring): ``(write-first delays, read-first delays, holds, {channel: multiplier},
+    the input signals in order)``."""
+    delays = [p for p in core.ports if p.kind == "delay"]
+    groups = {e.name: e.group for e in net.delays}
+    wf = [p for p in delays if groups[p.name] in WRITE_FIRST_GROUPS]
+    rf = [p for p in delays if groups[p.name] not in WRITE_FIRST_GROUPS]
+    holds = [p for p in core.ports if p.kind == "hold"]
+    mults = {p.param: p for p in core.ports if p.kind == "mult"}
+    order = [p.output for p in wf] + [p.output for p in rf] + [p.output for p in holds] + \
+            [mults[h.param].output for h in holds] + list(externals)
+    return wf, rf, holds, mults, order
+
+
 def build_discrete(cfg: SimConfig, gains: dict | None = None) -> DiscreteModel:
     """The discrete system of ``cfg`` (gains default: the task's solved ones)."""
     task = cfg.task_model()
@@ -249,14 +264,7 @@ def build_discrete(cfg: SimConfig, gains: dict | None = None) -> DiscreteModel:
     ext_signals, out_signals, channels = task.externals, task.out_signals, task.cue_channels
     Fw = control.tf([cfg.w_f], [1.0, cfg.w_f])
     core = net.core(delays="port", cues="port" if cfg.cues else "off", cue_filter=Fw, zero_delays="port")
-    delays = [p for p in core.ports if p.kind == "delay"]
-    groups = {e.name: e.group for e in net.delays}
-    wf = [p for p in delays if groups[p.name] in WRITE_FIRST_GROUPS]
-    rf = [p for p in delays if groups[p.name] not in WRITE_FIRST_GROUPS]
-    holds = [p for p in core.ports if p.kind == "hold"]
-    mults = {p.param: p for p in core.ports if p.kind == "mult"}
-    order = [p.output for p in wf] + [p.output for p in rf] + [p.output for p in holds] + \
-            [mults[h.param].output for h in holds] + list(ext_signals)
+    wf, rf, holds, mults, order = core_input_order(core, net, ext_signals)
     missing = [s for s in ext_signals if s not in core.inputs]
     if missing:
         raise ValueError(f"discrete: the network has no external input {missing}")

@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import SimConfig
-from ..discrete import WRITE_FIRST_GROUPS, DiscreteModel, DiscreteSystem, Layout, build_discrete, network_for, \
-    stack_systems
+from ..discrete import DiscreteModel, DiscreteSystem, Layout, build_discrete, network_for, \
+    core_input_order, stack_systems
 from ..model.network import assemble
 from ..model.notation import parse_factors
 
@@ -282,14 +282,7 @@ def build_parametric(cfg: SimConfig) -> ParametricSystem:
     model = build_discrete(cfg)
     layout, reference = stack_systems([model])
     # the input order of build_discrete
-    delays = [p for p in core.ports if p.kind == "delay"]
-    groups = {e.name: e.group for e in net.delays}
-    wf = [p for p in delays if groups[p.name] in WRITE_FIRST_GROUPS]
-    rf = [p for p in delays if groups[p.name] not in WRITE_FIRST_GROUPS]
-    holds = [p for p in core.ports if p.kind == "hold"]
-    mults = {p.param: p for p in core.ports if p.kind == "mult"}
-    order = [p.output for p in wf] + [p.output for p in rf] + [p.output for p in holds] + \
-            [mults[h.param].output for h in holds] + list(task.externals)
+    wf, rf, holds, mults, order = core_input_order(core, net, task.externals)
     cols = np.array([core.input_index(s) for s in order], int)
     if not np.array_equal(core.D[:, cols], model.D):
         raise RuntimeError("parametric: the input order differs from jaxfid.discrete.build_discrete's")
