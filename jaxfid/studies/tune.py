@@ -209,11 +209,13 @@ def _int(v, where: str, lo: int) -> int:
 
 
 def _check_keys(d, allowed, where: str):
-    if not isinstance(d, dict):
-        raise TuneError(f"{where}: expected a table, got {d!r}")
-    extra = sorted(set(d) - set(allowed))
-    if extra:
-        raise TuneError(f"{where}: unknown key(s) {extra}; allowed: {sorted(allowed)}")
+    """The task layer's key check (:func:`jaxfid.task.schema._check_keys`), as a TuneError."""
+    from ..task.schema import TaskError, _check_keys as check
+
+    try:
+        check(d, allowed, where)
+    except TaskError as exc:
+        raise TuneError(str(exc)) from None
 
 
 def _seeds(v, where: str) -> np.ndarray:
