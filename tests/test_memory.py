@@ -59,8 +59,8 @@ def _run(tmp_path, duration: float, seeds: int) -> dict:
 
 def test_peak_rss_flat_in_run_length_and_within_the_estimate(tmp_path):
     """From 60 s to 240 s (36000 more steps) the peak RSS grows by no more than the
-    estimate's run-length part plus SLACK_MB, for 8 and for 136 seeds (the estimate: 64 B
-    per step of commands on the host, 56 B per step on each device, 0.4 B per step per seed
+    estimate's run-length part plus SLACK_MB, for 8 and for 136 seeds (the estimate: 40 B
+    per step of commands on the host, 32 B per step on each device, 0.4 B per step per seed
     in flight of Welch boundaries, 8 seeds: 6 MB; 136 seeds: tile noise predrawn up to 16
     MB per device, 36 MB); from 8 to 136 seeds by no more than the estimate's growth plus
     SLACK_MB; and every run stays below its estimate plus BASE_MB."""

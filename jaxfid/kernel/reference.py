@@ -133,7 +133,7 @@ def step_inputs(static: KernelStatic, inp: SharedInputs, chan_keys) -> StepInput
     """The inputs of every step of a run for one seed; ``chan_keys`` (n_hold, 2) are its
     keys per cue channel (:func:`jaxfid.kernel.rollout.seed_keys`).  Each hold's keys are
     split here, before the scan: hold j of channel c draws from fold_in(key_c, j)."""
-    P, N = inp.t.shape
+    P, N = inp.ext.shape[:2]
     T = P * N
     k = jnp.arange(T, dtype=jnp.int32)
     i, j = k % N, k // N
@@ -145,7 +145,8 @@ def step_inputs(static: KernelStatic, inp: SharedInputs, chan_keys) -> StepInput
     else:
         keys = jnp.zeros((T, 0, 2), jnp.uint32)
     flat = lambda a: jnp.reshape(a, (T,) + a.shape[2:])
-    return StepInputs(k, i == 0, i == N - 1, flat(inp.mask), flat(inp.t), flat(inp.ext), flat(inp.ydes),
+    t = inp.t0[0] + static.dt * jnp.arange(T, dtype=inp.t0.dtype)  # t_k = t_0 + k dt, as the commands' grid
+    return StepInputs(k, i == 0, i == N - 1, flat(inp.mask(jnp.arange(P))), t, flat(inp.ext), flat(inp.desired),
                       (j * N_SEGMENTS) // P, keys)
 
 

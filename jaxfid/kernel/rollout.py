@@ -139,13 +139,41 @@ class _Carry(NamedTuple):
 
 
 class SharedInputs(NamedTuple):
-    """Per-period inputs shared by every seed and configuration."""
+    """Per-period inputs shared by every seed and configuration: per step only what the
+    kernel reads (the externals and the distinct desired trajectories: issue 14 item 2),
+    the steps' times and the padding derived (``t0`` + dt k, k < ``n_steps``)."""
 
     ext: jnp.ndarray  # (P, N, n_ext) external commands
-    t: jnp.ndarray  # (P, N)
-    ydes: jnp.ndarray  # (P, N, n_track) desired trajectories of the tracked outputs
-    mask: jnp.ndarray  # (P, N) 1 on real steps, 0 on padding
+    ydes: jnp.ndarray  # (P, N, n_distinct) the distinct desired trajectories of the tracked outputs
+    ydes_cols: jnp.ndarray  # (n_track,) int32: tracked output i follows ydes[..., ydes_cols[i]]
+    t0: jnp.ndarray  # (P,) time of each period's first step (the run's t_0 + dt j N, as t_k below)
+    n_steps: jnp.ndarray  # () int32: the real steps; those after them pad the last period
     period: jnp.ndarray  # (P,)
+
+    @property
+    def desired(self) -> jnp.ndarray:
+        """(P, N, n_track) the desired trajectory of every tracked output."""
+        return jnp.take(self.ydes, self.ydes_cols, axis=-1)
+
+    def mask(self, j) -> jnp.ndarray:
+        """(len(j), N): 1.0 on the real steps of periods ``j``, 0.0 on padding (and past the run)."""
+        N = self.ext.shape[1]
+        k = jnp.asarray(j, jnp.int32)[:, None] * N + jnp.arange(N, dtype=jnp.int32)[None, :]
+        return (k < self.n_steps).astype(self.ext.dtype)
+
+
+def distinct_columns(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(u, cols)`` with ``a[:, i] == u[:, cols[i]]`` bit for bit: the distinct columns of
+    ``a`` (steps, n), in their first order (the paper's y_des = h_des is stored once)."""
+    a = np.asarray(a, float)
+    keep, cols = [], []
+    for i in range(a.shape[1]):
+        hit = next((q for q, c in enumerate(keep) if a[:, c].tobytes() == a[:, i].tobytes()), None)
+        if hit is None:
+            keep.append(i)
+            hit = len(keep) - 1
+        cols.append(hit)
+    return a[:, keep], np.asarray(cols, np.int32)
 
 
 def seed_keys(seeds, hold_channels) -> jnp.ndarray:
@@ -158,6 +186,8 @@ def seed_keys(seeds, hold_channels) -> jnp.ndarray:
 
 
 def shared_inputs(commands: Commands, dt: float, period: int, dtype=jnp.float64) -> SharedInputs:
+    """The kernel's inputs from the whole-record commands, in periods of ``period`` steps
+    (the last one padded with its last step): 3 + 1 values per step for the paper's task."""
     steps = commands.time.size
     P = -(-steps // period)
     pad = P * period - steps
@@ -166,11 +196,10 @@ def shared_inputs(commands: Commands, dt: float, period: int, dtype=jnp.float64)
         a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)], axis=0) if pad else a
         return a.reshape((P, period) + a.shape[1:])
     ext = prep(commands.as_inputs())
-    t = (commands.time[0] + dt * np.arange(P * period)).reshape(P, period)
-    yd = prep(commands.desired())
-    mask = np.concatenate([np.ones(steps), np.zeros(pad)]).reshape(P, period)
-    return SharedInputs(jnp.asarray(ext, dtype), jnp.asarray(t, dtype), jnp.asarray(yd, dtype),
-                        jnp.asarray(mask, dtype), jnp.arange(P, dtype=jnp.int32))
+    t0 = (commands.time[0] + dt * np.arange(P * period))[::period]  # t_k of each period's first step
+    yd, cols = distinct_columns(commands.desired())
+    return SharedInputs(jnp.asarray(ext, dtype), jnp.asarray(prep(yd), dtype), jnp.asarray(cols, jnp.int32),
+                        jnp.asarray(t0, dtype), jnp.asarray(steps, jnp.int32), jnp.arange(P, dtype=jnp.int32))
 
 
 def _gather_delay(buf, k, n, L):
@@ -772,7 +801,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     # phasors and (with Welch) its basis inside its body.
     ne = inp.ext.shape[-1]
     blk = lambda a: a.reshape((nblk, Gp) + a.shape[1:])
-    tb = inp.t[::Gp, 0]  # (nblk,) start of each DFT block (its first period is never padding)
+    tb = inp.t0[::Gp]  # (nblk,) start of each DFT block (its first period is never padding)
 
     def periods(a, j, fill=None):
         """``a``'s periods ``j`` (Gp,): past the last one, the last one again (or ``fill``)."""
@@ -867,8 +896,8 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         tb_b, noise_b, ib = xs[:3]
         j = ib * Gp + jnp.arange(Gp, dtype=jnp.int32)  # the block's periods
         ext_b = periods(inp.ext, j)  # (Gp, N, n_ext)
-        ydes_b = periods(inp.ydes, j).reshape(Gp, nsub, Lb * nt)  # by (step, signal)
-        m_b = periods(inp.mask, j, 0.0).reshape(Gp, nsub, Lb, 1, 1)  # (period, block, step, 1, 1)
+        ydes_b = jnp.take(periods(inp.ydes, j), inp.ydes_cols, axis=-1).reshape(Gp, nsub, Lb * nt)  # by (step, signal)
+        m_b = inp.mask(j).reshape(Gp, nsub, Lb, 1, 1)  # (period, block, step, 1, 1)
         e_b, eh_b, ea_b, ec_b = block_inputs(ext_b, ydes_b)
         pxs = (e_b, eh_b, m_b, ea_b)
         cb, sb = jnp.cos(om * tb_b)[:, None, None], jnp.sin(om * tb_b)[:, None, None]  # (nf, 1, 1)
@@ -968,7 +997,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         o, h, cr, pr = rec  # (nblk, Gp, nsub, Lb, n_out, B), (nblk, Gp, n_hold, B), (nblk, Gp, nsub, Lb, 2 n_hold, B)
         o = jnp.swapaxes(o.reshape((Pp * N, no, B)), 1, 2)
         o = o[..., np.argsort(full)]
-        o = o.at[..., np.array(track)].add(padp(inp.ydes).reshape(Pp * N, 1, nt))  # y - y_des back to y, h
+        o = o.at[..., np.array(track)].add(padp(inp.desired).reshape(Pp * N, 1, nt))  # y - y_des back to y, h
         h = jnp.repeat(jnp.swapaxes(h.reshape((Pp, nh, B)), 1, 2), N, axis=0)
         pieces = [o, h]
         if cue:  # the cued errors, then the cue outputs

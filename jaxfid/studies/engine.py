@@ -422,11 +422,13 @@ def dft_store_dtype(n_cfg: int, n_seeds: int, *, dtype: str = "float64", n_omega
 
 
 #: host bytes per step a job holds for its whole run: the commands from the whole-record
-#: filter (``Commands``: time, y_c, ydot_c, h_c, y_des = h_des, the predicted y and h; float64)
-COMMAND_BYTES_PER_STEP = 64
-#: values per step of the kernel's inputs (``SharedInputs``: 3 commands, t, y_des, h_des, the
-#: mask), one copy on each device (on a CPU, in host memory)
-INPUT_VALUES_PER_STEP = 7
+#: filter (``Commands``: time, y_c, ydot_c, h_c and the one desired trajectory y_des = h_des
+#: of the paper's task; float64)
+COMMAND_BYTES_PER_STEP = 40
+#: values per step of the kernel's inputs (``SharedInputs``: the 3 externals and the
+#: distinct desired trajectories, 1 for the paper's task; the times and the padding mask are
+#: derived), one copy on each device (on a CPU, in host memory)
+INPUT_VALUES_PER_STEP = 4
 #: [R] the Welch spectra keep one running DFT (2 x 17 bins x 4 signals) per segment boundary:
 #: one per hop, 1000 steps for the default 10 s segments at 50% overlap and 5 ms
 WELCH_HOP_STEPS = 1000

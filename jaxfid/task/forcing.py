@@ -40,4 +40,4 @@ def direct_commands(task, steps: int, dt: float, lead_in: float) -> Commands:
     des = [ext[:, f["externals"].index(d)] if isinstance(d, str) else np.zeros(steps) for d in
            (f["desired"][s] for s in f["tracked"])]
     desired = np.stack(des, axis=1)
-    return Commands(t, ext, f["externals"], desired, f["tracked"], (0.0,) * len(f["tracked"]), None, desired.copy())
+    return Commands(t, ext, f["externals"], desired, f["tracked"], (0.0,) * len(f["tracked"]), None)

@@ -327,12 +327,14 @@ class Commands:
     Numpy arrays on the rollout's time grid ``time`` = k dt - lead_in: ``ext`` (steps,
     n_ext) the externals in the rollout's order ``names`` (the paper: y_c, ydot_c, h_c),
     ``desired_values`` (steps, n_track) the desired trajectories of the tracked outputs
-    ``tracked``; ``shift`` (advance per command, s), ``design``, ``tracking_model`` (P G_r
-    v(t + shift): the predicted tracked outputs).  Each external is an attribute by name
-    (``commands.y_c``), each desired trajectory by ``<tracked>_des`` (``commands.y_des``).
+    ``tracked``; ``shift`` (advance per command, s), ``design``.  Each external is an
+    attribute by name (``commands.y_c``), each desired trajectory by ``<tracked>_des``
+    (``commands.y_des``).  They are held for a whole run, so only these (issue 14 item 2:
+    40 B per step for the paper's task, whose tracked outputs share one desired
+    trajectory, held once as a read-only broadcast view).
     """
 
-    def __init__(self, time, ext, names, desired, tracked, shift, design, tracking_model):
+    def __init__(self, time, ext, names, desired, tracked, shift, design):
         self.time = time
         self.ext = np.asarray(ext)
         self.names = tuple(names)
@@ -340,7 +342,6 @@ class Commands:
         self.tracked = tuple(tracked)
         self.shift = tuple(shift)
         self.design = design
-        self.tracking_model = tracking_model
 
     def __getattr__(self, name):
         d = self.__dict__
@@ -420,7 +421,7 @@ def _lp(design: "InverseDesign", omega, allpass: bool = True) -> np.ndarray:
     return np.stack([a_w / (s_ / design.w_h + 1) ** (di + 1) for di in design.d], axis=1)
 
 
-def _commands(design: InverseDesign, tg, steps, dt, shifts, cmd, cmd_d, yd, pred, start: int = 0) -> Commands:
+def _commands(design: InverseDesign, tg, steps, dt, shifts, cmd, cmd_d, yd, start: int = 0) -> Commands:
     """The externals in the rollout's order: each command advanced by its shift, each
     rate the exact rate of its command (SPEC 7 step 7)."""
     idx = {c: i for i, c in enumerate(design.inputs)}
@@ -432,9 +433,9 @@ def _commands(design: InverseDesign, tg, steps, dt, shifts, cmd, cmd_d, yd, pred
         cols.append((cmd_d if e in rates else cmd)[k:k + steps, i])
     run = slice(start, start + steps)
     n = len(design.outputs)
-    return Commands(tg[run], np.stack(cols, axis=1), design.externals, np.stack([yd[run]] * n, axis=1), design.outputs,
-                    tuple(k * dt for k in shifts), design,
-                    np.stack([pred[start + shifts[i]:start + shifts[i] + steps, i] for i in range(n)], axis=1))
+    # every tracked output follows y_des: one column, broadcast (a read-only view)
+    return Commands(tg[run].copy(), np.stack(cols, axis=1), design.externals, np.broadcast_to(yd[run][:, None], (steps, n)),
+                    design.outputs, tuple(k * dt for k in shifts), design)
 
 
 def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseDesign | None = None,
@@ -470,7 +471,7 @@ def command_histories(steps: int, dt: float, lead_in: float, *, design: InverseD
     for i in range(n):
         errs = [np.sqrt(np.mean((pred[k:k + steps, i] - yd[:steps]) ** 2)) for k in range(n_shift + 1)]
         shifts.append(int(np.argmin(errs)))
-    return _commands(design, tg, steps, dt, shifts, cmd, cmd_d, yd, pred)
+    return _commands(design, tg, steps, dt, shifts, cmd, cmd_d, yd)
 
 
 def _best_shift(pred: np.ndarray, yd: np.ndarray, start: int, steps: int, n_shift: int) -> int:
@@ -518,4 +519,4 @@ def noncausal_commands(steps: int, dt: float, lead_in: float, *, design: Inverse
     pred, _ = _apply(Hp, Hp1, omega, R, n_fft, dt, tg, des)
     yd = des(tg)
     shifts = [_best_shift(pred[:, i], yd, n0, steps, n_shift) for i in range(n)]
-    return _commands(design, tg, steps, dt, shifts, cmd, cmd_d, yd, pred, start=n0)
+    return _commands(design, tg, steps, dt, shifts, cmd, cmd_d, yd, start=n0)
