@@ -7,7 +7,7 @@ folds the parent's high-water mark into it when the child execs, so inside a 1.4
 pytest process every child reported 1460 MB) and the
 :func:`jaxfid.studies.engine.memory_estimate` of its job.  Reference: the estimate, whose
 run-length part is the per-step bound the hardening issue sets (the commands on the host,
-the kernel's inputs on each device, the Welch boundaries of the seeds in flight; the
+the kernel's inputs on each device; the Welch spectra's running DFTs and the rest of the
 kernel's scan state flat).  Before this test the kernel kept per-step arrays of about 4.4
 KB per step (0.49 GB at 60 s, 0.98 GB at 600 s): the growth from 60 to 240 s would have
 been about 150 MB against an allowed 6-20 MB.
@@ -60,9 +60,8 @@ def _run(tmp_path, duration: float, seeds: int) -> dict:
 def test_peak_rss_flat_in_run_length_and_within_the_estimate(tmp_path):
     """From 60 s to 240 s (36000 more steps) the peak RSS grows by no more than the
     estimate's run-length part plus SLACK_MB, for 8 and for 136 seeds (the estimate: 40 B
-    per step of commands on the host, 32 B per step on each device, 0.4 B per step per seed
-    in flight of Welch boundaries, 8 seeds: 6 MB; 136 seeds: tile noise predrawn up to 16
-    MB per device, 36 MB); from 8 to 136 seeds by no more than the estimate's growth plus
+    per step of commands on the host, 32 B per step on each device: 4 MB; at 136 seeds
+    also the tile noise predrawn, up to 16 MB per device); from 8 to 136 seeds by no more than the estimate's growth plus
     SLACK_MB; and every run stays below its estimate plus BASE_MB."""
     runs = {(d, b): _run(tmp_path, d, b) for b in (8, 136) for d in (60.0, 240.0)}
     mb = lambda r, k="total_bytes": r[k] / 2**20

@@ -135,7 +135,7 @@ class _Carry(NamedTuple):
     r: jnp.ndarray  # (n_hold, B) noise multipliers of the current hold
     k: jnp.ndarray  # step counter
     red: Reductions
-    wz: tuple | None = None  # with Welch: running DFT (2, n_rect, 4, B), its values at the boundaries (nb + 1, ...)
+    wz: tuple | None = None  # with Welch: running DFT (2, n_rect, 4, B), a ring of its last boundaries' values (R + 1, ...), the segments' sums (3, n_bins, 2, B)
 
 
 class SharedInputs(NamedTuple):
@@ -446,7 +446,12 @@ class WelchSpec:
     window is applied in frequency, X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4 (the segment's
     mean, R(0), cancels exactly against the window's own DFT: the mean removal costs
     nothing).  The per-block basis is built inside the scan from the block's index and a
-    table of one segment's phasors (M values): nothing of the run's length is kept.
+    table of one segment's phasors (M values).  Each segment is reduced at the
+    boundary where it ends, from Z there and at its start (kept in a ring of the last few
+    boundaries' Z), into running sums over the segments (issue 14 item 2): nothing of the
+    run's length is kept.  Summed in segment order, so the spectra differ from a sum over
+    all the segments at once (the all-boundaries form before) by rounding: up to 4 ulp,
+    6.7e-16 relative, on Table 3 configurations 1, 5 and the nominal at 16 seeds.
     """
 
     segment: int
@@ -534,8 +539,25 @@ def _welch_plan(sp: WelchSpec, nblk: int, K: int):
         for j, (q, p) in enumerate(x):
             bq[b, j] = q
             bp[b, j] = p
+    # streamed (issue 14 item 2): each boundary's Z goes to a ring of R slots (+1 spare), and
+    # the segment that ends there is reduced at once, from its start's slot
+    where = {n: q for q, n in enumerate(bnd)}
+    a = sp.start + sp.hop * np.arange(sp.n_segments)
+    qa = np.array([where[int(v)] for v in a], np.int32)
+    qb = np.array([where[int(v) + M] for v in a], np.int32)
+    R = int(np.max(qb - qa)) + 1  # a segment's start is still in the ring at its end
+    ends = np.full(len(bnd) + 1, -1, np.int32)  # the segment ending at each boundary (the spare: none)
+    ends[qb] = np.arange(sp.n_segments, dtype=np.int32)
+    ring = lambda q: np.where(q >= len(bnd), R, q % R).astype(np.int32)
+    seg = ends[bq]  # (nblk, nbd)
+    start_slot = np.where(seg >= 0, ring(qa[np.maximum(seg, 0)]), R).astype(np.int32)
+    k = np.arange(1, sp.n_rect + 1)
+    phs = 2 * np.pi * (((a - sp.start)[:, None] * k[None, :]) % M) / M  # (nseg, n_rect): exp(+j w_k (a - t0) dt)
+    lseg = int(ends[last]) if last >= 0 else -1
     return dict(nbd=nbd, cos=np.cos(ph), sin=np.sin(ph), bq=bq, bp=bp, last=last,
-                count=np.array([len(x) for x in per], np.int32))
+                count=np.array([len(x) for x in per], np.int32), R=R, slot=ring(bq), seg=seg, start_slot=start_slot,
+                seg_cos=np.cos(phs), seg_sin=np.sin(phs), last_seg=lseg,
+                last_start=int(ring(qa[lseg])) if lseg >= 0 else R, last_slot=int(ring(np.int32(last))) if last >= 0 else R)
 
 
 def _welch_block_basis(wb, b, bp, K: int, dtype):
@@ -550,36 +572,37 @@ def _welch_block_basis(wb, b, bp, K: int, dtype):
     return E, bm
 
 
-def _welch_finish(sp: WelchSpec, dt: float, Zb):
-    """Running DFTs at the segment boundaries ``Zb`` (n_boundaries, 2, n_rect, 4, B) ->
-    (P_cu [Re, Im] (B, 2, n_bins, 2), P_cc (B, 2, n_bins)) as scipy's one-sided density.
-
-    Z(n) = sum over steps m < n of x_m exp(-j w_k (m - t0) dt); a segment from step a to b
-    has the rectangular DFT R(k) = exp(j w_k (a - t0) dt) (Z(b) - Z(a))."""
-    M, nb = sp.segment, sp.n_bins
-    k = np.arange(1, sp.n_rect + 1)
-    where = {n: q for q, n in enumerate(sp.boundaries())}
-    a = sp.start + sp.hop * np.arange(sp.n_segments)  # every segment at once: a program whose size
-    qa, qb = (np.array([where[int(v)] for v in x], np.int32) for x in (a, a + M))  # does not grow with the run
-    ph = 2 * np.pi * (((a - sp.start)[:, None] * k[None, :]) % M) / M  # (nseg, n_rect)
-    c_, s_ = (jnp.asarray(v, Zb.dtype)[:, :, None, None] for v in (np.cos(ph), np.sin(ph)))
-    d_re, d_im = Zb[qb, 0] - Zb[qa, 0], Zb[qb, 1] - Zb[qa, 1]  # (nseg, n_rect, 4, B)
-    re = c_ * d_re - s_ * d_im  # exp(+j ph) (d_re + j d_im)
+def _welch_segment(sp: WelchSpec, za, zb, c, s):
+    """One segment's terms (3, n_bins, axes, B): [Re, Im] of conj(C) U and |C|^2 (before
+    the density's scale) from the running DFTs ``za``, ``zb`` (2, n_rect, 4, B) at its ends
+    and ``c``, ``s`` (n_rect,) = cos, sin of w_k (a - t0) dt.  Z(n) = sum over steps m < n
+    of x_m exp(-j w_k (m - t0) dt); a segment from step a to b has the rectangular DFT
+    R(k) = exp(j w_k (a - t0) dt) (Z(b) - Z(a)), windowed in frequency (Hann)."""
+    nb = sp.n_bins
+    c_, s_ = c[:, None, None], s[:, None, None]
+    d_re, d_im = zb[0] - za[0], zb[1] - za[1]  # (n_rect, 4, B)
+    re = c_ * d_re - s_ * d_im
     im = c_ * d_im + s_ * d_re
-    if sp.window == "hann":  # X(k) = R(k)/2 - R(k-1)/4 - R(k+1)/4, R(0) cancelled by the mean removal
-        pad = lambda v: jnp.concatenate([jnp.zeros_like(v[:, :1]), v], axis=1)  # R(0) -> 0
-        hw = lambda v: 0.5 * v[:, :nb] - 0.25 * pad(v)[:, :nb] - 0.25 * v[:, 1:nb + 1]
+    if sp.window == "hann":
+        pad = lambda v: jnp.concatenate([jnp.zeros_like(v[:1]), v], axis=0)
+        hw = lambda v: 0.5 * v[:nb] - 0.25 * pad(v)[:nb] - 0.25 * v[1:nb + 1]
         re, im = hw(re), hw(im)
-    w = welch_window(sp.window, M)
-    scale = 2.0 * dt / float(np.sum(w * w))  # one-sided density: 2 / (fs sum w^2)
-    na = re.shape[2] // 2  # metric axes: commands, then numerators
-    cr, ci, ur, ui = re[:, :, :na], im[:, :, :na], re[:, :, na:], im[:, :, na:]  # (nseg, nb, axes, B)
-    ns = sp.n_segments
-    cu_re = scale * jnp.sum(cr * ur + ci * ui, axis=0) / ns  # conj(C) U
-    cu_im = scale * jnp.sum(cr * ui - ci * ur, axis=0) / ns
-    cc = scale * jnp.sum(cr * cr + ci * ci, axis=0) / ns
-    cu = jnp.stack([cu_re, cu_im], axis=-1)  # (nb, 2, B, 2)
-    return jnp.transpose(cu, (2, 1, 0, 3)), jnp.transpose(cc, (2, 1, 0))
+    na = re.shape[1] // 2
+    cr, ci, ur, ui = re[:, :na], im[:, :na], re[:, na:], im[:, na:]
+    return jnp.stack([cr * ur + ci * ui, cr * ui - ci * ur, cr * cr + ci * ci])
+
+
+def _welch_scale(sp: WelchSpec, dt: float) -> float:
+    w = welch_window(sp.window, sp.segment)
+    return 2.0 * dt / float(np.sum(w * w))  # one-sided density: 2 / (fs sum w^2)
+
+
+def _welch_from_sums(sp: WelchSpec, dt: float, acc):
+    """The running sums over the segments (3, n_bins, axes, B) of :func:`_welch_segment`
+    -> (P_cu [Re, Im] (B, 2, n_bins, 2), P_cc (B, 2, n_bins)) as scipy's one-sided density."""
+    scale, ns = _welch_scale(sp, dt), sp.n_segments
+    cu = jnp.stack([scale * acc[0] / ns, scale * acc[1] / ns], axis=-1)  # (nb, 2, B, 2)
+    return jnp.transpose(cu, (2, 1, 0, 3)), jnp.transpose(scale * acc[2] / ns, (2, 1, 0))
 
 
 @dataclass(frozen=True)
@@ -952,12 +975,17 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         keep = (alive & ~jnp.any(bad | (~real & (xabs_p > bound)), axis=0))
         hist = jax.lax.dynamic_update_slice_in_dim(c.hist, jnp.where(keep, c.hist[:, K:K + L], 0.0), 0, axis=1)
         wz = c.wz
-        if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced (one product)
-            Zr, Zb = wz
+        if wsp is not None:  # the running DFT: sampled at the block's boundaries, then advanced (one product);
+            Zr, ring, acc = wz  # a segment ending at a boundary is reduced there, into the running sums
             Y = yw[2 * rk:].reshape((1 + wp["nbd"],) + Zr.shape)
+            slot, seg, s0 = xs[4]
             for j in range(wp["nbd"]):
-                Zb = jax.lax.dynamic_update_index_in_dim(Zb, Zr + Y[1 + j], bq[j], 0)
-            wz = (Zr + Y[0], Zb)
+                zq = Zr + Y[1 + j]
+                sj = jnp.maximum(seg[j], 0)
+                term = _welch_segment(wsp, ring[s0[j]], zq, sc[sj], ss[sj])
+                acc = jnp.where(seg[j] >= 0, acc + term, acc)
+                ring = jax.lax.dynamic_update_index_in_dim(ring, zq, slot[j], 0)
+            wz = (Zr + Y[0], ring, acc)
         c = _Carry(jnp.where(keep, c.x, 0.0), hist, jnp.where(keep, c.held, 0.0), c.r, c.k, red, wz)
         if report:  # a tick per DFT block (a host callback: an effect, never optimised away)
             jax.debug.callback(_block_tick, ib)
@@ -977,16 +1005,20 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         wp = _welch_plan(wsp, nblk, K)
         wb = (wsp, jnp.asarray(wp["cos"], dtype), jnp.asarray(wp["sin"], dtype))
         nr = wsp.n_rect
-        scan_xs = scan_xs + ((jnp.asarray(wp["bq"]), jnp.asarray(wp["bp"]), jnp.asarray(wp["count"])),)
-        c0 = c0._replace(wz=(z(2, nr, nD, B), z(len(wsp.boundaries()) + 1, 2, nr, nD, B)))
+        scan_xs = scan_xs + ((jnp.asarray(wp["bq"]), jnp.asarray(wp["bp"]), jnp.asarray(wp["count"])),
+                             (jnp.asarray(wp["slot"]), jnp.asarray(wp["seg"]), jnp.asarray(wp["start_slot"])))
+        sc, ss = jnp.asarray(wp["seg_cos"], dtype), jnp.asarray(wp["seg_sin"], dtype)  # (nseg, n_rect)
+        # flat in the run length: the running DFT, a ring of R + 1 of its samples, the sums
+        c0 = c0._replace(wz=(z(2, nr, nD, B), z(wp["R"] + 1, 2, nr, nD, B), z(3, wsp.n_bins, nD // 2, B)))
     cT, rec = jax.lax.scan(jax.checkpoint(block_body) if st.remat else block_body, c0, scan_xs)
     red = cT.red
     wcu = wcc = None
     if wsp is not None:  # diverged seeds: zero, as the DFTs
-        Zr, Zb = cT.wz
-        if wp["last"] >= 0:  # a boundary at the very end of the run
-            Zb = Zb.at[wp["last"]].set(Zr)
-        wcu, wcc = _welch_finish(wsp, dt, Zb)
+        Zr, ring, acc = cT.wz
+        if wp["last_seg"] >= 0:  # a segment ending at the very end of the run
+            ls = wp["last_seg"]
+            acc = acc + _welch_segment(wsp, ring[wp["last_start"]], Zr, sc[ls], ss[ls])
+        wcu, wcc = _welch_from_sums(wsp, dt, acc)
         wcu, wcc = (jnp.where(red.alive[:, None, None, None], wcu, 0.0),
                     jnp.where(red.alive[:, None, None], wcc, 0.0))
     red = Reductions(jnp.transpose(red.dft, (3, 2, 1, 0)), red.sse.T, red.maxerr.T,

@@ -34,7 +34,7 @@ from ..runtime import compile_seconds, ensure_configured, require_x64
 __all__ = ["Chunk", "execute", "simulate", "RolloutResult", "seed_layout", "SEED_ALIGN", "memory_estimate",
            "auto_chunk", "memory_note", "dft_store_dtype", "CHUNK_BUDGET_BYTES", "DFT_STORE_BUDGET_BYTES",
            "REDUCTION_FIELDS", "WELCH_FIELDS", "PLATFORM_FIELDS", "welch_options", "kernel_welch", "COMMAND_BYTES_PER_STEP",
-           "INPUT_VALUES_PER_STEP", "WELCH_HOP_STEPS", "default_chunk", "CHUNK_TARGET_S", "IN_CHUNK_PROGRESS_S",
+           "INPUT_VALUES_PER_STEP", "WELCH_RUNNING_DFTS", "default_chunk", "CHUNK_TARGET_S", "IN_CHUNK_PROGRESS_S",
            "IN_CHUNK_REPORT_S"]
 
 #: seeds per device and per tile are padded to a multiple of this (the seed axis is the
@@ -429,15 +429,16 @@ COMMAND_BYTES_PER_STEP = 40
 #: distinct desired trajectories, 1 for the paper's task; the times and the padding mask are
 #: derived), one copy on each device (on a CPU, in host memory)
 INPUT_VALUES_PER_STEP = 4
-#: [R] the Welch spectra keep one running DFT (2 x 17 bins x 4 signals) per segment boundary:
-#: one per hop, 1000 steps for the default 10 s segments at 50% overlap and 5 ms
-WELCH_HOP_STEPS = 1000
+#: the Welch spectra's running DFTs (2 x 17 bins x 4 signals) a seed keeps: the running one, a
+#: ring of the last boundaries' (4 slots for 50% overlap, one spare) and the segments' sums;
+#: flat in the run length (issue 14 item 2; they grew with it, one per 1000-step hop, before)
+WELCH_RUNNING_DFTS = 7
 
 
 def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None = None, records: bool = False,
                     dtype: str = "float64", n_omega: int = len(METRIC_OMEGA), n_hold: int = 5,
                     dft_store: str | None = None, devices: int | None = None,
-                    welch_hop_steps: int | None = WELCH_HOP_STEPS) -> dict:
+                    welch: bool = True) -> dict:
     """Bytes a job holds (issue 6, issue 14 item 2): the results, which grow with seeds and
     configurations only (the DFTs dominate: 4 signals x n_omega complex per seed and
     configuration, kept as :func:`dft_store_dtype`); the chunks' working set (the outputs
@@ -445,8 +446,9 @@ def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None =
     when asked for, grow with steps); and what grows with the run's ``steps`` without
     records (``input_bytes``): the commands on the host (:data:`COMMAND_BYTES_PER_STEP`),
     the kernel's inputs on each of ``devices`` devices (:data:`INPUT_VALUES_PER_STEP`;
-    default: the local devices); ``welch_bytes``: the Welch spectra's running DFT at every
-    segment boundary of the seeds in flight (``welch_hop_steps``; None: no Welch spectra);
+    default: the local devices); ``welch_bytes``: the Welch spectra's running DFTs of the
+    seeds in flight (:data:`WELCH_RUNNING_DFTS`, flat in the run length; ``welch`` False:
+    no Welch spectra);
     ``noise_bytes``: the noise of a tile drawn for the whole run (three times its normals
     while they are drawn), while they stay under :data:`jaxfid.kernel.rollout.NOISE_PREDRAW_BYTES`
     per device (then drawn per DFT block).  The kernel's scan state is flat in
@@ -471,9 +473,8 @@ def memory_estimate(n_cfg: int, n_seeds: int, steps: int, *, chunk: int | None =
     tiled = tile is not None
     in_flight = tile * ndev if tiled else n_cfg * n_pad  # seeds the scans advance at once, over the devices
     welch = 0
-    if welch_hop_steps:  # the carry holds every boundary's running DFT, about three times (the scan's
-        # buffers and the update's copy; measured: Table 3 at 128 seeds, 600 s: 0.59 GB for this term)
-        welch = in_flight * 3 * (steps // int(welch_hop_steps) + 2) * 2 * 17 * 4 * item
+    if welch:  # the carry holds them about three times (the scan's buffers and the update's copy)
+        welch = in_flight * 3 * WELCH_RUNNING_DFTS * 2 * 17 * 4 * item
     noise = 3 * ndev * min(NOISE_PREDRAW_BYTES, 2 * (steps // 12 + 50) * n_hold * tile * 8) if tiled else 0  # 2 seed sets; x3: drawing
     inputs = steps * (COMMAND_BYTES_PER_STEP + ndev * INPUT_VALUES_PER_STEP * item)
     return {"result_bytes": int(result), "chunk_bytes": int(work), "input_bytes": int(inputs), "welch_bytes": int(welch),
@@ -543,5 +544,5 @@ def memory_note(n_cfg: int, n_seeds: int, steps: int, *, dtype: str = "float64",
     return (f"memory estimate: {mb(m['total_bytes'])} = results {mb(m['result_bytes'])} ({n_cfg} configurations x "
             f"{n_seeds} seeds, {dtype}, DFTs kept as {m['dft_store']}) + working set {mb(m['chunk_bytes'])} (chunks of {m['chunk']} seeds) "
             f"+ run-long inputs {mb(m['input_bytes'] + m['welch_bytes'] + m['noise_bytes'])} ({steps} steps: commands, their copy on "
-            f"{m['devices']} devices, Welch boundaries, tile noise), "
+            f"{m['devices']} devices, Welch running DFTs, tile noise), "
             f"plus about 0.5 GB for Python and JAX; time estimate: about {time_estimate_s(n_cfg, n_seeds, steps):.0f} s")
