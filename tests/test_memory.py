@@ -137,3 +137,34 @@ def test_noise_drawn_in_the_scan_equals_the_predrawn(monkeypatch):
         x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
         assert x.tobytes() == y.tobytes(), f
     assert np.std(a.rms_err) > 0  # the seeds' noise differs: the check sees it
+
+
+def test_welch_state_flat_in_run_length():
+    """The compiled kernel's temporaries with the Welch spectra on do not grow with the run
+    (issue 14 item 2): at 64 seeds, 10 s and 40 s (6000 more steps, 60 more boundaries of
+    1 s segments at 50% overlap) they differ by less than 64 KB.  Reference: the
+    all-boundaries form it replaced kept one running DFT per boundary (3 bins x 4 signals
+    x [Re, Im] x 64 seeds, float64: 12 KB), 0.7 MB more at 40 s (measured on the main
+    before, at 20 s and 120 s: +2.28 MB, this test failing).  XLA's
+    ``Compiled.memory_analysis`` reports the sizes; nothing is run."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxfid.config import METRIC_OMEGA, WelchOptions, table3_config
+    from jaxfid.discrete import prepare
+    from jaxfid.kernel import rollout as ro
+    from jaxfid.studies.engine import kernel_welch
+
+    temps = {}
+    for d in (10.0, 40.0):
+        cfg = table3_config("1", duration=d)
+        prob = prepare([cfg])
+        sys_ = jax.tree_util.tree_map(jnp.asarray, prob.system)
+        st = ro.kernel_static(prob.layout, prob.system, omega=METRIC_OMEGA, dt=cfg.dt, bound=cfg.bound, clip=cfg.clip,
+                              welch=kernel_welch(WelchOptions(segment=1.0), cfg))
+        keys = ro.seed_keys(np.arange(64), prob.layout.hold_channels)[None]
+        inp = ro.shared_inputs(prob.commands, cfg.dt, prob.layout.period)
+        temps[d] = ro.rollout.lower(st, sys_, keys, inp).compile().memory_analysis().temp_size_in_bytes
+    assert temps[10.0] > 0
+    assert abs(temps[40.0] - temps[10.0]) < 64 * 1024, temps
