@@ -141,11 +141,12 @@ def test_noise_drawn_in_the_scan_equals_the_predrawn(monkeypatch):
 
 def test_welch_state_flat_in_run_length():
     """The compiled kernel's temporaries with the Welch spectra on do not grow with the run
-    (issue 14 item 2): at 64 seeds, 10 s and 40 s (6000 more steps, 60 more boundaries of
-    1 s segments at 50% overlap) they differ by less than 64 KB.  Reference: the
+    (issue 14 item 2): at 64 seeds, 20 s and 120 s (20000 more steps, 200 more boundaries
+    of 1 s segments at 50% overlap; both runs have DFT blocks of the same length) they
+    differ by less than 64 KB (measured: 256 B).  Reference: the
     all-boundaries form it replaced kept one running DFT per boundary (3 bins x 4 signals
-    x [Re, Im] x 64 seeds, float64: 12 KB), 0.7 MB more at 40 s (measured on the main
-    before, at 20 s and 120 s: +2.28 MB, this test failing).  XLA's
+    x [Re, Im] x 64 seeds, float64: 12 KB): 2.28 MB more at 120 s, measured on the main
+    before, where this test fails.  XLA's
     ``Compiled.memory_analysis`` reports the sizes; nothing is run."""
     import jax
     import jax.numpy as jnp
@@ -157,7 +158,7 @@ def test_welch_state_flat_in_run_length():
     from jaxfid.studies.engine import kernel_welch
 
     temps = {}
-    for d in (10.0, 40.0):
+    for d in (20.0, 120.0):
         cfg = table3_config("1", duration=d)
         prob = prepare([cfg])
         sys_ = jax.tree_util.tree_map(jnp.asarray, prob.system)
@@ -166,5 +167,5 @@ def test_welch_state_flat_in_run_length():
         keys = ro.seed_keys(np.arange(64), prob.layout.hold_channels)[None]
         inp = ro.shared_inputs(prob.commands, cfg.dt, prob.layout.period)
         temps[d] = ro.rollout.lower(st, sys_, keys, inp).compile().memory_analysis().temp_size_in_bytes
-    assert temps[10.0] > 0
-    assert abs(temps[40.0] - temps[10.0]) < 64 * 1024, temps
+    assert temps[20.0] > 0
+    assert abs(temps[120.0] - temps[20.0]) < 64 * 1024, temps
