@@ -439,16 +439,6 @@ def cmd_plot(args) -> int:
 
 
 # -- remnant and calibration ----------------------------------------------------------------
-def _task_from_args(args, **extra):
-    from .studies.remnant import RemnantTask
-
-    kw = dict(plant=args.plant, nperseg=args.nperseg, segments=args.segments)
-    if getattr(args, "w_f", None) is not None:
-        kw["w_f"] = args.w_f
-    kw.update(extra)
-    return RemnantTask(**kw)
-
-
 def cmd_remnant(args) -> int:
     """``jaxfid remnant``: the remnant study over a task, run by the kernel (a built-in
     remnant task or a task file; ``--plant`` picks the built-in one whose Y_PF form fits
@@ -520,18 +510,19 @@ def cmd_calibrate(args) -> int:
     import pathlib
 
     from .plots.calibration import plot_calibration
-    from .studies.calibrate import SHIPPED, calibrate, calibration_psds, resolve_reference
-    from .studies.remnant import RemnantModel
+    from .model.visual_cue import W_F
+    from .studies.calibrate import SHIPPED, RemnantProblem, calibrate, calibration_psds, resolve_reference
     from .studies.store import write_npz, write_text
 
     from .studies.store import check_out_dir
 
     check_out_dir(args.out)
     ref = resolve_reference(args.reference)
-    task = _task_from_args(args)
-    model = RemnantModel(task)
-    print(f"plant {task.plant}: K_e = {model.design['K_e']:.6g}, Y_PF = {model.design['Y_PF']} "
-          f"(crossover {model.design['crossover_rad_s']:.4g} rad/s, PM {model.design['phase_margin_deg']:.4g} deg)")
+    problem = RemnantProblem(args.plant, w_f=W_F if args.w_f is None else args.w_f, nperseg=args.nperseg,
+                             segments=args.segments)
+    d = problem.design
+    print(f"plant {problem.plant}: task {problem.task}, K_e = {d['K_e']:.6g}, Y_PF = {d['Y_PF']} (the task's joint "
+          f"gain solve); loss and gradient through the kernel")
 
     def progress(it, loss, dv, wf):
         msg = f"iter {it:3d}/{args.iterations}  loss {loss:9.4f} dB^2  dvar {dv:.5g}"
@@ -539,7 +530,7 @@ def cmd_calibrate(args) -> int:
             msg += f"  w_f {wf:.5g} rad/s"
         print(msg, flush=True)
 
-    res = calibrate(model, ref, band=tuple(args.band), seeds=args.seeds, seed_start=args.seed_start,
+    res = calibrate(problem, ref, band=tuple(args.band), seeds=args.seeds, seed_start=args.seed_start,
                     iterations=args.iterations, dvar0=args.dvar0, w_f0=args.w_f, fit_filter=args.fit_filter,
                     optimizer=args.optimizer, learning_rate=args.lr, progress=progress)
     res["reference"] = args.reference if str(args.reference) in SHIPPED else ref.source
@@ -548,9 +539,9 @@ def cmd_calibrate(args) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "calibration.json", json.dumps(res, indent=1))
-    psds = calibration_psds(model, ref, res)
+    psds = calibration_psds(problem, ref, res)
     write_npz(out / "calibration_psd.npz", psds)
-    png = plot_calibration(out / "calibration.png", psds, res, plant=task.plant)
+    png = plot_calibration(out / "calibration.png", psds, res, plant=args.plant)
     w = f", w_f = {res['w_f']:.5g} rad/s" if args.fit_filter else ""
     print(f"dvar = {res['dvar']:.5g}{w}, loss {res['loss_initial']:.4g} -> {res['loss']:.4g} dB^2; "
           f"wrote {out / 'calibration.json'} and {png}")

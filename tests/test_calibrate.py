@@ -1,6 +1,12 @@
 """Tests of the dvar calibration and reference spectra (jaxfid.studies.calibrate; SPEC 10).
 
-Each test names its independent reference in its docstring.
+The calibration's loss and gradient run through the study kernel
+(:class:`jaxfid.studies.calibrate.RemnantProblem`: the remnant task rebuilt by the
+parametric build, run by ``jaxfid.kernel.rollout``).  Each test names its independent
+reference in its docstring: central finite differences of the same loss, and the remnant
+scan of :class:`jaxfid.studies.remnant.RemnantModel` (its own reduced discretisation of the
+same loop and its own K_e/K_1 solve, tested against python-control in tests/test_remnant.py),
+kept as the reference the kernel path is checked against.
 """
 
 from __future__ import annotations
@@ -12,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 
 from jaxfid.studies import calibrate as C
@@ -25,9 +30,33 @@ TINY_CLI = ["--nperseg", "1024", "--segments", "3"]
 
 @pytest.fixture(scope="module")
 def tiny():
-    """1/s loop, short record, and a flat -20 dB reference on a log grid."""
-    m = R.build(plant="1/(0)", **TINY)
-    return m, C.resolve_reference("levison1969_flat")
+    """1/s remnant task on the kernel, short record, and a flat -20 dB reference on a log grid."""
+    return C.RemnantProblem("1/(0)", **TINY), C.resolve_reference("levison1969_flat")
+
+
+#: the gradient point and seeds of the gradient tests (one compile of each function)
+THETA = (math.log(0.7), math.log(10.0))
+GSEEDS = np.arange(10**6, 10**6 + 2)
+GBAND = (1.5, 40)
+
+
+def _ref_args(ref, band):
+    sel = (ref.omega >= band[0]) & (ref.omega <= band[1])
+    return jnp.asarray(np.log(ref.omega[sel])), jnp.asarray(ref.psd_db[sel])
+
+
+def _scan_loss(plant, ref, band, seeds):
+    """The calibration loss through the remnant scan (RemnantModel): the reference."""
+    m = R.build(plant=plant, **TINY)
+    psd = R._psd_db_fn(*m.statics, m.task.n_skip, int(m.task.nperseg))
+    rw, rd = _ref_args(ref, band)
+    keys, mats, c = m.keys(seeds), tuple(m.mats), jnp.asarray(m.command)
+
+    def loss(theta):
+        omega, db, ok = psd(mats, c, jnp.exp(theta[0]), jnp.exp(theta[1]), keys)
+        return jnp.mean((jnp.interp(rw, jnp.log(omega[1:]), db[1:]) - rd) ** 2)
+
+    return jax.jit(jax.value_and_grad(loss))
 
 
 # -- reference files ------------------------------------------------------------------------
@@ -102,40 +131,59 @@ def test_unknown_reference_and_overlapping_seeds(tiny, tmp_path):
 
 
 # -- gradient -----------------------------------------------------------------------------
-def test_loss_gradient_checks_and_is_nonzero(tiny):
-    """The calibration loss's reverse-mode gradient w.r.t. log dvar and log w_f passes
-    ``jax.test_util.check_grads`` (independent reference: finite differences of the
-    loss) and is not zero; with fit_filter off the w_f gradient is exactly zero."""
+def test_kernel_loss_and_gradient_match_the_scan_and_finite_differences(tiny):
+    """The calibration loss through the kernel and its forward-mode gradient w.r.t.
+    log dvar and log w_f (fit_filter on): independent references (1) central finite
+    differences of the same loss, the same seeds (h = 1e-5 in the log parameters:
+    agreement 1e-6 relative), (2) the remnant scan (RemnantModel: its own reduced ZOH
+    discretisation and K_e/K_1 solve) at the same point and seeds: the loss to 1e-9
+    relative (the two differ by rounding, 3e-12 dB in the PSD), its reverse-mode gradient
+    to 1e-7.  Not zero (dB^2 per unit log dvar)."""
     m, ref = tiny
-    t = m.task
-    _, _, args = C.loss_args(m, ref, (1.5, 40), np.arange(10**6, 10**6 + 2))
-    loss = C.make_loss(*m.statics, t.n_skip, int(t.nperseg), True)
-    f = jax.jit(lambda th: loss(th, *args)[0])
-    theta = jnp.array([math.log(0.7), math.log(10.0)])
-    check_grads(f, (theta,), order=1, modes=("rev",), eps=1e-5, atol=1e-6, rtol=1e-6)
-    g = jax.grad(f)(theta)
-    assert abs(float(g[0])) > 1.0  # dB^2 per unit log dvar
-    # a central difference in log dvar by hand
+    rw, rd = _ref_args(ref, GBAND)
+    f, args = m.value_and_grad_fn(GSEEDS, fit_filter=True, mode="forward")
+    theta = jnp.array(THETA)
+    v, g = f(theta, *args, rw, rd)
+    v, g = float(v), np.asarray(g)
+    assert abs(g[0]) > 1.0 and abs(g[1]) > 1.0
     h = 1e-5
-    fd = (float(f(theta + jnp.array([h, 0.0]))) - float(f(theta - jnp.array([h, 0.0])))) / (2 * h)
-    assert float(g[0]) == pytest.approx(fd, rel=1e-5)
-    (_, _), g_fixed = C.loss_and_grad_fn(*m.statics, t.n_skip, int(t.nperseg), False)(theta, *args)
-    assert float(g_fixed[1]) == 0.0 and float(g_fixed[0]) == pytest.approx(float(g[0]), rel=1e-12)
+    for i in range(2):
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (float(f(theta + e, *args, rw, rd)[0]) - float(f(theta - e, *args, rw, rd)[0])) / (2 * h)
+        assert g[i] == pytest.approx(fd, rel=1e-6), i
+    vs, gs = _scan_loss("1/(0)", ref, GBAND, GSEEDS)(theta)
+    assert v == pytest.approx(float(vs), rel=1e-9)
+    np.testing.assert_allclose(g, np.asarray(gs), rtol=1e-7)
+
+
+def test_reverse_mode_equals_forward_mode(tiny):
+    """Reverse mode (one vjp through the kernel, the scan checkpointed per DFT block)
+    gives the forward-mode gradient (independent: a different differentiation of the same
+    program) to 1e-9; without fit_filter the w_f component is exactly zero."""
+    m, ref = tiny
+    rw, rd = _ref_args(ref, GBAND)
+    theta = jnp.array(THETA)
+    ff, fargs = m.value_and_grad_fn(GSEEDS, fit_filter=True, mode="forward")
+    vf, gf = ff(theta, *fargs, rw, rd)
+    f, args = m.value_and_grad_fn(GSEEDS, fit_filter=False, mode="reverse")
+    vr, gr = f(theta, *args, rw, rd)
+    assert float(vr) == pytest.approx(float(vf), rel=1e-12)
+    assert float(gr[1]) == 0.0 and float(gr[0]) == pytest.approx(float(gf[0]), rel=1e-9)
 
 
 def test_second_calibration_does_not_recompile(tiny):
     """A second calibration with the same shapes reuses the compiled step (optax-style
     no-recompile check: the jitted function's cache holds one entry)."""
     m, ref = tiny
-    t = m.task
-    kw = dict(band=(1.5, 40), seeds=2, iterations=3)
+    kw = dict(band=GBAND, seeds=2, iterations=3)
     r1 = C.calibrate(m, ref, dvar0=1.0, **kw)
     r2 = C.calibrate(m, ref, dvar0=0.5, **kw)
-    _, step = C.lbfgs_step_fn(*m.statics, t.n_skip, int(t.nperseg), False)
+    _, step, _ = m.lbfgs_step_fn(GSEEDS)
     assert step._cache_size() == 1
     assert r1["loss"] < r1["loss_initial"] and r2["loss"] < r2["loss_initial"]
-    # Adam, the optional optimizer, also lowers the loss
-    r3 = C.calibrate(m, ref, dvar0=1.0, optimizer="adam", learning_rate=0.1, **kw)
+    assert r1["task"] == "remnant_rate" and r1["gradient"].startswith("forward")
+    # Adam, the optional optimizer, also lowers the loss (the gradient tests' compiled function)
+    r3 = C.calibrate(m, ref, dvar0=1.0, optimizer="adam", learning_rate=0.1, fit_filter=True, **kw)
     assert r3["loss"] < r3["loss_initial"] and r3["optimizer"].startswith("adam")
 
 

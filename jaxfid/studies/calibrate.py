@@ -27,19 +27,20 @@ Magdaleno, AMRL-TR-71-63, 1971.
 
 from __future__ import annotations
 
-import functools
 import math
 import pathlib
 from typing import NamedTuple
 
 import numpy as np
 
-from .remnant import SEED_OFFSET_CALIBRATION, RemnantModel, _psd_db_fn, check_positive
+from ..model.visual_cue import W_F
+from .remnant import (DIVERGENCE_FACTOR, SEED_OFFSET_CALIBRATION, RemnantTask, check_integer_steps, check_positive,
+                      kernel_design, normalized_psd, remnant_configs, remnant_task_for)
 
 __all__ = [
     "Reference", "SHIPPED", "DATA_DIR", "read_reference", "write_reference", "resolve_reference",
-    "parametric_reference", "calibrate", "make_loss", "loss_and_grad_fn", "loss_args", "check_band",
-    "calibration_psds", "lbfgs_step_fn", "OPTIMIZERS", "SEED_OFFSET_CALIBRATION", "check_positive", "seed_range",
+    "parametric_reference", "calibrate", "RemnantProblem", "GRAD_MODES", "check_band",
+    "calibration_psds", "OPTIMIZERS", "SEED_OFFSET_CALIBRATION", "check_positive", "seed_range",
     "DEFAULT_BAND", "FIRST_ORDER_K2", "FIRST_ORDER_T", "LEVISON_RHO",
 ]
 
@@ -217,50 +218,247 @@ def check_band(band, ref: Reference, omega_model: np.ndarray) -> tuple[float, fl
     return lo, hi
 
 
-# -- the loss ---------------------------------------------------------------------------
-def make_loss(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter: bool):
-    """The pure calibration loss ``loss(theta, mats, c, keys, ref_logw, ref_db) -> (loss, ok)``.
+# -- the remnant task on the kernel, as a function of (dvar, w_f) ------------------------------
+#: gradient modes of the loss (``RemnantProblem.value_and_grad``): [R] 'forward' (the
+#: default) is one ``jax.jvp`` per fitted parameter, batched; 'reverse' one ``jax.vjp`` with
+#: the scan checkpointed per DFT block.  For 1-2 parameters forward is the cheaper
+#: (docs/remnant.md, "Calibration": measured)
+GRAD_MODES = ("forward", "reverse")
 
-    theta = [log dvar, log w_f]; without ``fit_filter`` w_f is held (``stop_gradient``).
-    ``ok`` flags, per seed, a loop that stayed finite and bounded.
+
+class RemnantProblem:
+    """The remnant study of ``jaxfid remnant`` on the study kernel, as a differentiable
+    function of the cue's noise variance and noise-filter break frequency.
+
+    The task (``remnant_rate`` / ``remnant_accel``, or a task file with one cue block) is
+    configured as ``jaxfid remnant`` does (:func:`jaxfid.studies.remnant.remnant_configs`),
+    built once by the numpy path and rebuilt at any (dvar, w_f) by the parametric build
+    (:func:`jaxfid.kernel.parametric.build_parametric`: parameters ``dvar_<channel>`` and
+    ``w_f``, the core discretised with ``jax.scipy.linalg.expm``), run by
+    :func:`jaxfid.kernel.rollout.rollout` with the cue records on (the cued error ``e`` and
+    the cue output ``e_hat`` per step), the seeds' keys held fixed.  The PSD is
+    :func:`jaxfid.studies.remnant.normalized_psd` of n_eff = e_hat - e after ``settle``,
+    each seed's over its mean-square displayed error, the seeds averaged: the estimator of
+    :func:`jaxfid.studies.remnant.kernel_psd_db` (``jaxfid remnant``, Figs. 4-7), in jnp.
+    (The kernel's in-scan Welch reduction streams the spectra of the metric axes' c and
+    u_m, not of n_eff nor the per-seed mean(e^2), so the records are used.)
+
+    Parameters
+    ----------
+    plant : str, optional
+        the controlled element: with no ``task``, the built-in task whose Y_PF form fits it
+        (:func:`jaxfid.studies.remnant.remnant_task_for`); with a ``task``, its vehicle.
+    task : str, optional
+        a remnant task's name or file.
+    w_f : float
+        the configuration's cue filter break frequency (rad/s; the start of a fit).
+    ts, del_v, settle, nperseg, segments : as :func:`jaxfid.studies.remnant.remnant_configs`.
     """
-    import jax
-    import jax.numpy as jnp
 
-    psd = _psd_db_fn(n_delay, n_hold, dt, clip, n_skip, nperseg)
+    def __init__(self, plant: str | None = None, *, task: str | None = None, task_params=(), w_f: float = W_F,
+                 ts: float = 0.06, del_v: float = 0.0, settle: float = RemnantTask.settle,
+                 nperseg: int = RemnantTask.nperseg, segments: int = RemnantTask.segments):
+        import jax.numpy as jnp
 
-    def loss(theta, mats, c, keys, ref_logw, ref_db):
-        log_wf = theta[1] if fit_filter else jax.lax.stop_gradient(theta[1])
-        omega, db, ok = psd(mats, c, jnp.exp(theta[0]), jnp.exp(log_wf), keys)
-        model = jnp.interp(ref_logw, jnp.log(omega[1:]), db[1:])
-        return jnp.mean((model - ref_db) ** 2), ok
+        from ..discrete import commands_for, cue_record_signals
+        from ..kernel.parametric import build_parametric
+        from ..kernel.rollout import shared_inputs
+        from ..runtime import ensure_configured
 
-    return loss
+        ensure_configured()
+        if task is None:
+            if plant is None:
+                raise ValueError("plant: give a plant (e.g. '1/(0)') or a remnant task")
+            task, task_params = remnant_task_for(plant)
+        elif plant is not None:
+            task_params = tuple(task_params) + (("vehicle.tf", plant),)
+        w_f = check_positive("w_f", w_f)
+        nperseg = int(nperseg)
+        RemnantTask(nperseg=nperseg, segments=int(segments), settle=settle)  # their checks (ValueError naming them)
+        self.cfg = cfg = remnant_configs(task, (1.0,), ts=ts, w_f=w_f, del_v=del_v, settle=settle, nperseg=nperseg,
+                                         segments=segments, task_params=task_params)[0]
+        tm = cfg.task_model()
+        self.task = tm.name
+        self.plant = plant if plant is not None else tm.raw["vehicle"].get("tf", "(state space)")
+        self.design = kernel_design(cfg)
+        self.ps = build_parametric(cfg)
+        self.channel = tm.cue_channels[0]
+        self.dvar_name = f"dvar_{self.channel}"
+        if set(self.ps.values) != {self.dvar_name, "w_f"}:
+            raise ValueError(f"task: {tm.name!r} has the parameters {sorted(self.ps.values)}; a remnant calibration "
+                             f"needs exactly {self.dvar_name!r} and 'w_f' (one cue block, no motion)")
+        lay = self.ps.model.layout
+        names = cue_record_signals(lay)
+        base = len(tm.out_signals) + len(lay.hold_channels)  # the records: outputs, held values, cue records
+        self._cols = (base + names.index(self.channel), base + names.index(self.channel + "_hat"))
+        cmds = commands_for(cfg)
+        ext = np.asarray(cmds.as_inputs())
+        self.command = ext[:, 0] if ext.ndim == 2 else ext
+        self.steps = int(cmds.time.size)
+        self.n_skip = check_integer_steps("settle", settle, cfg.dt, minimum=0)
+        self.nperseg, self.segments, self.settle = nperseg, int(segments), float(settle)
+        self.omega = 2 * np.pi * np.fft.rfftfreq(nperseg, cfg.dt)
+        self.w_f = w_f
+        self._inp = shared_inputs(cmds, cfg.dt, self.ps.layout.period, jnp.float64)
+        self._seeds = {}  # seeds -> (keys, inputs, static, n)
+        self._jit = {}  # (kind, seeds, ...) -> jitted function: one compile each per problem
 
+    # -- the kernel run ------------------------------------------------------------------
+    def _prepared(self, seeds, remat: bool = False):
+        from ..estimate.metric import metric_grid
+        from ..kernel.rollout import kernel_static, seed_keys
+        from ..kernel.sharding import put_replicated, put_seeds, seed_mesh
+        from .engine import seed_layout
 
-@functools.lru_cache(maxsize=None)
-def loss_and_grad_fn(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter: bool):
-    """jit(value_and_grad(:func:`make_loss`)), cached: compiled once per shape.
+        seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        key = (tuple(seeds.tolist()), bool(remat))
+        if key not in self._seeds:
+            cfg, lay = self.cfg, self.ps.layout
+            mesh = seed_mesh()  # the seed axis over the host devices, as the engine's runs
+            tile, n_pad = seed_layout(seeds.size, 1 if mesh is None else mesh.size)
+            s = np.concatenate([seeds, np.repeat(seeds[-1:], n_pad - seeds.size)]) if n_pad > seeds.size else seeds
+            keys = put_seeds(np.asarray(seed_keys(s, lay.hold_channels))[None], mesh)
+            static = kernel_static(lay, self.ps.reference, omega=metric_grid(cfg.task_model())[0], dt=cfg.dt,
+                                   bound=cfg.bound, clip=cfg.clip, records=True, cue_records=True, tile=tile,
+                                   mesh=mesh, remat=remat)
+            self._seeds[key] = (keys, put_replicated(self._inp, mesh), static, int(seeds.size))
+        return self._seeds[key]
 
-    Signature: ``f(theta, mats, c, keys, ref_logw, ref_db) -> ((loss, ok), grad)``.
-    """
-    import jax
+    def _psd_fn(self, static, n: int):
+        """``(log dvar, log w_f, keys, inputs) -> (psd_db, ok)`` in jnp (``ok`` per seed:
+        alive, finite and below :data:`~jaxfid.studies.remnant.DIVERGENCE_FACTOR`)."""
+        import jax.numpy as jnp
 
-    return jax.jit(jax.value_and_grad(make_loss(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter),
-                                      has_aux=True))
+        from ..kernel.rollout import rollout
 
+        ce, ch = self._cols
+        k0, dt, nps = self.n_skip, self.cfg.dt, self.nperseg
+        peak = 1.0 + float(np.max(np.abs(self.command)))
+        sets = jnp.zeros(1, jnp.int32)
 
-def loss_args(model: RemnantModel, reference: Reference, band, seed_arr):
-    """The non-parameter arguments of the loss for ``model`` against ``reference`` in ``band``."""
-    import jax.numpy as jnp
+        def f(log_dvar, log_wf, keys, inp):
+            sys = self.ps.system({self.dvar_name: jnp.exp(log_dvar), "w_f": jnp.exp(log_wf)})
+            red, outs = rollout(static, sys, keys, inp, sets)
+            o = outs[0, :self.steps, :n]  # (steps, seeds, signals)
+            e, eh = o[..., ce].T, o[..., ch].T  # (seeds, steps)
+            ok = red.alive[0, :n] & jnp.all(jnp.isfinite(e), axis=-1) & \
+                (jnp.max(jnp.abs(e), axis=-1) < DIVERGENCE_FACTOR * peak)
+            _, P = normalized_psd(e[:, k0:], (eh - e)[:, k0:], dt, nps)
+            return 10.0 * jnp.log10(P), ok
 
-    t = model.task
-    omega_model = 2 * np.pi * np.fft.rfftfreq(int(t.nperseg), t.dt)
-    lo, hi = check_band(band, reference, omega_model)
-    sel = (reference.omega >= lo) & (reference.omega <= hi)
-    args = (tuple(model.mats), jnp.asarray(model.command), model.keys(seed_arr),
-            jnp.asarray(np.log(reference.omega[sel])), jnp.asarray(reference.psd_db[sel]))
-    return (lo, hi), int(sel.sum()), args
+        return f
+
+    def psd_db(self, seeds, *, dvar: float, w_f: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(omega rad/s, the normalised n_eff PSD in dB) at (dvar, w_f) on ``seeds``, through
+        the parametric build and the kernel.  A diverged seed is refused, naming it."""
+        import jax
+        import jax.numpy as jnp
+
+        dvar = check_positive("dvar", dvar)
+        w_f = check_positive("w_f", self.w_f if w_f is None else w_f)
+        keys, inp, static, n = self._prepared(seeds)
+        k = ("psd", static, n)
+        if k not in self._jit:
+            self._jit[k] = jax.jit(self._psd_fn(static, n))
+        db, ok = self._jit[k](jnp.float64(math.log(dvar)), jnp.float64(math.log(w_f)), keys, inp)
+        ok = np.asarray(ok)
+        if not ok.all():
+            raise ValueError(f"task {self.task!r}: the loop diverged for seeds {np.asarray(seeds)[~ok][:10].tolist()} "
+                             f"at dvar = {dvar}, w_f = {w_f}")
+        return self.omega, np.asarray(db)
+
+    # -- the loss ------------------------------------------------------------------------
+    def _loss_fn(self, static, n: int, fit_filter: bool):
+        """``loss(theta, keys, inp, ref_logw, ref_db) -> (loss, ok)``, theta = [log dvar,
+        log w_f] (w_f held by ``stop_gradient`` without ``fit_filter``)."""
+        import jax
+        import jax.numpy as jnp
+
+        psd = self._psd_fn(static, n)
+        logw = jnp.asarray(np.log(self.omega[1:]))
+
+        def loss(theta, keys, inp, ref_logw, ref_db):
+            log_wf = theta[1] if fit_filter else jax.lax.stop_gradient(theta[1])
+            db, ok = psd(theta[0], log_wf, keys, inp)
+            model = jnp.interp(ref_logw, logw, db[1:])
+            return jnp.mean((model - ref_db) ** 2), ok
+
+        return loss
+
+    def objective(self, seeds, *, fit_filter: bool = False, mode: str = "forward", remat: bool = True):
+        """``(f, args)``: ``f(theta, *args, ref_logw, ref_db)`` the loss (NaN when a seed
+        diverged), differentiable by ``jax.grad``; ``args`` the seeds' keys and the inputs.
+
+        ``mode='forward'``: ``f`` is a ``jax.custom_vjp`` whose derivative is one ``jax.jvp``
+        per fitted parameter (batched), so that optax's line search, which calls
+        ``jax.value_and_grad``, runs the kernel forward only.  ``mode='reverse'``: plain
+        reverse mode through the kernel (``remat``: one carry per DFT block)."""
+        import jax
+        import jax.numpy as jnp
+
+        if mode not in GRAD_MODES:
+            raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
+        keys, inp, static, n = self._prepared(seeds, remat=remat and mode == "reverse")
+        loss = self._loss_fn(static, n, fit_filter)
+
+        def value(theta, keys, inp, rw, rd):
+            v, ok = loss(theta, keys, inp, rw, rd)
+            return jnp.where(jnp.all(ok), v, jnp.nan)
+
+        if mode == "reverse":
+            return value, (keys, inp)
+        basis = jnp.eye(2)[: 2 if fit_filter else 1]
+
+        def value_and_grad(theta, *a):
+            jv = lambda t: jax.jvp(lambda th: value(th, *a), (theta,), (t,))
+            v, d = jax.vmap(jv, out_axes=(None, 0))(basis)
+            return v, jnp.zeros(2, d.dtype).at[: d.shape[0]].set(d)
+
+        @jax.custom_vjp
+        def f(theta, *a):
+            return value(theta, *a)
+
+        def f_fwd(theta, *a):
+            v, g = value_and_grad(theta, *a)
+            return v, g
+
+        def f_bwd(g, ct):
+            return (ct * g,) + (None,) * 4
+
+        f.defvjp(f_fwd, f_bwd)
+        return f, (keys, inp)
+
+    def value_and_grad_fn(self, seeds, *, fit_filter: bool = False, mode: str = "forward"):
+        """``(jit(value_and_grad(f)), args)`` of :meth:`objective`, compiled once per
+        (seeds, fit_filter, mode) and problem."""
+        import jax
+
+        f, args = self.objective(seeds, fit_filter=fit_filter, mode=mode)
+        k = ("vg", tuple(np.asarray(seeds).tolist()), bool(fit_filter), mode)
+        if k not in self._jit:
+            self._jit[k] = jax.jit(jax.value_and_grad(f))
+        return self._jit[k], args
+
+    def lbfgs_step_fn(self, seeds, *, fit_filter: bool = False, mode: str = "forward"):
+        """``(optax.lbfgs(), jitted step, args)``: ``step(theta, state, *args, ref_logw,
+        ref_db) -> (theta, state, loss)``, one L-BFGS iteration with optax's zoom line search
+        (strong Wolfe) on the loss, which is NaN when any seed's loop diverged (the line
+        search then backs off).  Compiled once per (seeds, fit_filter, mode) and problem."""
+        import jax
+        import optax
+
+        f, args = self.objective(seeds, fit_filter=fit_filter, mode=mode)
+        k = ("lbfgs", tuple(np.asarray(seeds).tolist()), bool(fit_filter), mode)
+        opt = optax.lbfgs()
+        if k not in self._jit:
+            def step(theta, state, *a):
+                fa = lambda p: f(p, *a)
+                value, grad = optax.value_and_grad_from_state(fa)(theta, state=state)
+                updates, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=fa)
+                return optax.apply_updates(theta, updates), state, value
+
+            self._jit[k] = jax.jit(step)
+        return opt, self._jit[k], args
 
 
 def seed_range(count: int, start: int) -> np.ndarray:
@@ -271,51 +469,20 @@ def seed_range(count: int, start: int) -> np.ndarray:
     return np.arange(int(start), int(start) + count)
 
 
-def model_psd_on(model: RemnantModel, seeds, omega_ref, *, dvar, w_f):
-    omega, db = model.psd_db(seeds, dvar=dvar, w_f=w_f)
-    return np.interp(np.log(omega_ref), np.log(omega[1:]), db[1:])
-
-
-@functools.lru_cache(maxsize=None)
-def lbfgs_step_fn(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter: bool):
-    """(optax.lbfgs(), jitted step) for one static configuration (compiled once per shape).
-
-    ``step(theta, state, mats, c, keys, ref_logw, ref_db) -> (theta, state, loss)``: one
-    L-BFGS iteration with optax's zoom line search (strong Wolfe) on the loss, which is
-    NaN when any seed's loop diverged (the line search then backs off).
-    """
-    import jax
-    import jax.numpy as jnp
-    import optax
-
-    loss = make_loss(n_delay, n_hold, dt, clip, n_skip, nperseg, fit_filter)
-    opt = optax.lbfgs()
-
-    def step(theta, state, *args):
-        def f(p):
-            val, ok = loss(p, *args)
-            return jnp.where(jnp.all(ok), val, jnp.nan)
-
-        value, grad = optax.value_and_grad_from_state(f)(theta, state=state)
-        updates, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=f)
-        return optax.apply_updates(theta, updates), state, value
-
-    return opt, jax.jit(step)
-
-
 OPTIMIZERS = ("lbfgs", "adam")
 
 
-def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, seeds: int = 16,
+def calibrate(problem: RemnantProblem, reference: Reference, *, band=DEFAULT_BAND, seeds: int = 16,
               seed_start: int = SEED_OFFSET_CALIBRATION, iterations: int = 20, dvar0: float = 1.0,
               w_f0: float | None = None, fit_filter: bool = False, optimizer: str = "lbfgs",
-              learning_rate: float = 0.05, xtol: float = 1e-7, progress=None) -> dict:
-    """Fit log(dvar) (and log(w_f) with ``fit_filter``) to ``reference`` with optax.
+              learning_rate: float = 0.05, xtol: float = 1e-7, mode: str = "forward", progress=None) -> dict:
+    """Fit log(dvar) (and log(w_f) with ``fit_filter``) to ``reference`` with optax, the
+    loss and its gradient through the study kernel (:class:`RemnantProblem`).
 
     Parameters
     ----------
-    model : RemnantModel
-        The built loop (plant, gains, record settings).
+    problem : RemnantProblem
+        The remnant task on the kernel (plant, gains, record settings).
     reference : Reference
     band : (lo, hi)
         rad/s, within the reference's range and the model's Welch grid.
@@ -326,7 +493,7 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
     iterations : int
         Most optimizer iterations; L-BFGS stops earlier once max |d theta| < ``xtol``.
     dvar0, w_f0 : float
-        Start values (w_f0 defaults to the model's w_f).
+        Start values (w_f0 defaults to the problem's w_f).
     optimizer : {'lbfgs', 'adam'}
         [R] ``optax.lbfgs`` (default: the loss is nearly quadratic in log dvar and L-BFGS
         converges in 2-6 iterations) or ``optax.adam(learning_rate)`` (rings around the
@@ -335,6 +502,8 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
         Adam's step size on the log parameters.
     xtol : float
         [R] L-BFGS stopping tolerance on the log parameters.
+    mode : {'forward', 'reverse'}
+        how the gradient is taken (:data:`GRAD_MODES`).
     progress : callable or None
         Called with (iteration, loss, dvar, w_f) for every evaluated point.
 
@@ -347,10 +516,14 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
     import jax.numpy as jnp
     import optax
 
+    if not isinstance(problem, RemnantProblem):
+        raise ValueError(f"problem: expected a RemnantProblem, got {type(problem).__name__}")
     dvar0 = check_positive("dvar0", dvar0)
-    w_f0 = check_positive("w_f0", model.task.w_f if w_f0 is None else w_f0)
+    w_f0 = check_positive("w_f0", problem.w_f if w_f0 is None else w_f0)
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
+    if mode not in GRAD_MODES:
+        raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
     check_positive("learning_rate", learning_rate)
     iterations = int(iterations)
     if iterations < 0:
@@ -361,10 +534,10 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
         if seed_arr[0] < rs + rn and rs < seed_arr[-1] + 1:
             raise ValueError(f"seeds {seed_arr[0]}..{seed_arr[-1]} overlap the seeds {rs}..{rs + rn - 1} that made "
                              f"reference {reference.source}; choose a disjoint seed_start")
-    t = model.task
-    (lo, hi), n_band, args = loss_args(model, reference, band, seed_arr)
+    lo, hi = check_band(band, reference, problem.omega)
+    sel = (reference.omega >= lo) & (reference.omega <= hi)
+    ref_args = (jnp.asarray(np.log(reference.omega[sel])), jnp.asarray(reference.psd_db[sel]))
     theta = jnp.array([math.log(dvar0), math.log(w_f0)])
-    statics = (*model.statics, t.n_skip, int(t.nperseg), bool(fit_filter))
     history = []
 
     def record(it, loss, th):
@@ -377,14 +550,14 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
             progress(it, float(loss), dv, wf)
 
     done = 0
-    if optimizer == "lbfgs":
+    if optimizer == "lbfgs" and iterations > 0:
         import jax
 
-        opt, step = lbfgs_step_fn(*statics)
+        opt, step, args = problem.lbfgs_step_fn(seed_arr, fit_filter=fit_filter, mode=mode)
         # strong dtypes, as the jitted step returns them: one compile, not two
         state = jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype), opt.init(theta))
         for it in range(iterations):
-            new, state, value = step(theta, state, *args)
+            new, state, value = step(theta, state, *args, *ref_args)
             if it == 0:
                 record(0, float(value), np.asarray(theta))
             done = it + 1
@@ -392,31 +565,30 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
             record(done, float(optax.tree_utils.tree_get(state, "value")), np.asarray(theta))
             if np.max(np.abs(np.asarray(theta) - theta_old)) < xtol:
                 break
-        if iterations == 0:
-            (loss, ok), _ = loss_and_grad_fn(*statics)(theta, *args)
-            record(0, float(loss) if np.all(np.asarray(ok)) else np.nan, np.asarray(theta))
     else:
-        f = loss_and_grad_fn(*statics)
+        f, args = problem.value_and_grad_fn(seed_arr, fit_filter=fit_filter, mode=mode)
         opt = optax.adam(learning_rate)
         state = opt.init(theta)
         for it in range(iterations + 1):
-            (loss, ok), g = f(theta, *args)
-            record(it, float(loss) if np.all(np.asarray(ok)) else np.nan, np.asarray(theta))
+            loss, g = f(theta, *args, *ref_args)
+            record(it, float(loss), np.asarray(theta))
             if it == iterations:
                 break
             updates, state = opt.update(g, state, theta)
             theta = optax.apply_updates(theta, updates)
             done = it + 1
+    d = problem.design
     out = {
-        "plant": t.plant, "dvar": history[-1]["dvar"], "loss": history[-1]["loss"],
+        "plant": problem.plant, "task": problem.task, "dvar": history[-1]["dvar"], "loss": history[-1]["loss"],
         "loss_units": "dB^2 (mean squared dB difference over the band)",
         "loss_initial": history[0]["loss"], "dvar0": dvar0, "iterations": done, "max_iterations": iterations,
-        "band": [lo, hi], "reference": reference.source, "reference_points_in_band": n_band,
+        "band": [lo, hi], "reference": reference.source, "reference_points_in_band": int(sel.sum()),
         "seeds": {"start": int(seed_arr[0]), "count": int(seed_arr.size)},
         "fit_filter": bool(fit_filter), "optimizer": optimizer if optimizer == "lbfgs" else f"adam(lr={learning_rate})",
-        "K_e": model.design["K_e"], "K_1": model.design["K_1"], "Y_PF": model.design["Y_PF"],
-        "ts": t.ts, "tau0": t.tau0, "dt": t.dt, "nperseg": int(t.nperseg), "segments": int(t.segments),
-        "history": history,
+        "gradient": f"{mode} mode through the kernel (jaxfid.kernel.rollout, parametric build)",
+        "K_e": d["K_e"], "K_1": d["K_1"], "Y_PF": d["Y_PF"],
+        "ts": float(problem.cfg.ts), "tau0": d["tau0"], "dt": float(problem.cfg.dt), "nperseg": problem.nperseg,
+        "segments": problem.segments, "history": history,
     }
     if fit_filter:
         out["w_f"] = history[-1]["w_f"]
@@ -427,13 +599,13 @@ def calibrate(model: RemnantModel, reference: Reference, *, band=DEFAULT_BAND, s
 
 
 # -- what the calibration figure draws ------------------------------------------------------
-def calibration_psds(model: RemnantModel, reference: Reference, result: dict) -> dict:
-    """The model's PSD before and after a calibration (on its seeds), with the reference:
-    the arrays :func:`jaxfid.plots.calibration.plot_calibration` draws."""
+def calibration_psds(problem: RemnantProblem, reference: Reference, result: dict) -> dict:
+    """The model's PSD before and after a calibration (on its seeds, through the kernel),
+    with the reference: the arrays :func:`jaxfid.plots.calibration.plot_calibration` draws."""
     seeds = np.arange(result["seeds"]["start"], result["seeds"]["start"] + result["seeds"]["count"])
     w0 = result.get("w_f0", result.get("w_f_fixed"))
     w1 = result.get("w_f", w0)
-    om, db0 = model.psd_db(seeds, dvar=result["dvar0"], w_f=w0)
-    _, db1 = model.psd_db(seeds, dvar=result["dvar"], w_f=w1)
+    om, db0 = problem.psd_db(seeds, dvar=result["dvar0"], w_f=w0)
+    _, db1 = problem.psd_db(seeds, dvar=result["dvar"], w_f=w1)
     return {"omega": om, "psd_db_before": db0, "psd_db_after": db1, "reference_omega": reference.omega,
             "reference_psd_db": reference.psd_db}

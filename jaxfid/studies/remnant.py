@@ -63,7 +63,7 @@ __all__ = [
     "SumOfSines", "RemnantTask", "LoopMatrices", "RemnantModel", "Records", "PF_FORMS",
     "parse_plant", "solve_gains", "build", "welch", "normalized_psd", "check_integer_steps",
     "check_positive", "SEED_OFFSET_CALIBRATION", "REMNANT_TASKS", "remnant_task_for", "remnant_configs",
-    "KernelRecords", "kernel_records", "kernel_psd_db",
+    "KernelRecords", "kernel_records", "kernel_psd_db", "kernel_design",
 ]
 
 PF_FORMS = ("auto", "gain", "lag")
@@ -765,3 +765,23 @@ def kernel_psd_db(rec: KernelRecords, *, settle: float = RemnantTask.settle, npe
         omega, P = normalized_psd(jnp.asarray(e[:, k0:]), jnp.asarray((eh - e)[:, k0:]), c.dt, int(nperseg))
         out.append(10.0 * np.log10(np.asarray(P)))
     return np.asarray(omega), np.stack(out)
+
+
+def kernel_design(cfg) -> dict:
+    """The structural loop of a remnant configuration as the task builder solved it
+    (:func:`jaxfid.discrete.config_gains`): ``K_e``, ``K_1`` (the loop's ``K_PF``), ``Y_PF``
+    written as :class:`RemnantModel`'s forms (``K_1`` or ``K_1/(s+a)``) and ``tau0``."""
+    from ..discrete import config_gains
+    from ..model.notation import parse
+
+    g = config_gains(cfg)
+    lp = cfg.task_model().loops[0]
+    k_pf = float(g[f"{lp.name}.K_PF"])
+    ypf = f"{k_pf:.4g}"
+    if lp.params.get("Y_PF"):  # K_1 Y_PF, labelled as RemnantModel's 'lag' form K_1/(s+a)
+        ypf = f"{k_pf:.6g}*{lp.params['Y_PF']}"
+        den = np.trim_zeros(np.asarray(parse(lp.params["Y_PF"]).den[0][0], float), "f")
+        if den.size == 2:
+            ypf = f"{k_pf / den[0]:.6g}/(s+{den[1] / den[0]:g})"
+    return {"K_e": float(g[f"{lp.name}.K_e"]), "K_1": k_pf, "Y_PF": ypf, "tau0": float(lp.params.get("tau0", 0.0)),
+            "gains": {k: float(v) for k, v in g.items()}}

@@ -11,11 +11,10 @@ Every curve and the time history are the kernel's (issue 17): the built-in tasks
 ``remnant_rate`` and ``remnant_accel`` run by :func:`jaxfid.studies.engine.simulate` with
 records, the cue channel's cued error and output read from them
 (:func:`jaxfid.studies.remnant.kernel_records`), the PSD by the same normalised Welch
-estimator (:func:`jaxfid.studies.remnant.kernel_psd_db`).  Only the calibration (the fitted
-dvar) runs the differentiable scan of :class:`jaxfid.studies.remnant.RemnantModel`
-(:func:`jaxfid.studies.calibrate.calibrate`); the calibrated curve is then the kernel's at
-that dvar.  The kernel's records equal the scan's to 1e-13 and the PSDs to 3e-12 dB
-(``tests/test_remnant_task.py``, ``docs/remnant.md``).
+estimator (:func:`jaxfid.studies.remnant.kernel_psd_db`).  The calibration (the fitted
+dvar, :func:`jaxfid.studies.calibrate.calibrate`) runs the same task on the kernel too,
+rebuilt at each (dvar, w_f) by the parametric build (:class:`jaxfid.studies.calibrate.RemnantProblem`,
+issue 16); the calibrated curve is then the engine's at that dvar.
 
 ``quick=True`` (short records, few seeds, no calibration) is for headless CI.
 """
@@ -27,10 +26,9 @@ import pathlib
 
 import numpy as np
 
-from .remnant import (REMNANT_TASKS, SEED_OFFSET_CALIBRATION, RemnantModel, RemnantTask, kernel_psd_db,
+from .remnant import (REMNANT_TASKS, SEED_OFFSET_CALIBRATION, RemnantTask, kernel_design, kernel_psd_db,
                       kernel_records, remnant_configs)
 from .store import write_npz, write_text
-from ..model.notation import parse
 
 __all__ = ["remnant_figure_data", "DVAR_SWEEP", "PAPER_DVAR", "PLANTS", "TASKS", "DATA_NPZ", "DATA_JSON"]
 
@@ -50,7 +48,7 @@ def remnant_figure_data(out_dir, *, seeds: int = 16, quick: bool = False) -> lis
     """Simulate on the kernel (and, unless ``quick``, calibrate) what Figs. 4-7 draw; write
     ``remnant_figures.npz`` (arrays) and ``remnant_figures.json`` (settings, gains,
     calibrated dvar) into ``out_dir``; return their paths."""
-    from .calibrate import SHIPPED, calibrate, resolve_reference
+    from .calibrate import SHIPPED, RemnantProblem, calibrate, resolve_reference
 
     if isinstance(seeds, bool) or int(seeds) < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
@@ -77,19 +75,11 @@ def remnant_figure_data(out_dir, *, seeds: int = 16, quick: bool = False) -> lis
             a["fig4_e_hat"], a["fig4_n_eff"] = rec.e_hat[0, 0, k], rec.n_eff[0, 0, k]
             for i, dv in enumerate(DVAR_SWEEP):
                 a["fig7_omega"], a[f"fig7_db_{i}"] = om, db[dvars.index(dv)]
-        g = rec.gains
-        lp = rec.configs[0].task_model().loops[0]
-        k_pf = g[f"{lp.name}.K_PF"]
-        ypf = f"{k_pf:.4g}"
-        if lp.params.get("Y_PF"):  # K_1 Y_PF, labelled as RemnantModel's 'lag' form K_1/(s+a)
-            ypf = f"{k_pf:.6g}*{lp.params['Y_PF']}"
-            den = np.trim_zeros(np.asarray(parse(lp.params["Y_PF"]).den[0][0], float), "f")
-            if den.size == 2:
-                ypf = f"{k_pf / den[0]:.6g}/(s+{den[1] / den[0]:g})"
-        meta["plants"][name] = {"task": TASKS[name], "K_e": float(g[f"{lp.name}.K_e"]), "Y_PF": ypf,
+        d = kernel_design(rec.configs[0])
+        meta["plants"][name] = {"task": TASKS[name], "K_e": d["K_e"], "Y_PF": d["Y_PF"],
                                 "ts": float(rec.configs[0].ts)}
-        if not quick:  # the fit runs the differentiable scan (jaxfid calibrate's); the curve is the kernel's
-            m = RemnantModel(RemnantTask(plant=PLANTS[name], **kw))
+        if not quick:  # the fit (jaxfid calibrate's, through the kernel), then the kernel's curve at it
+            m = RemnantProblem(task=TASKS[name], **kw)
             meta["calibrated"][name] = {}
             fits = {}
             for rname, ref in refs.items():
