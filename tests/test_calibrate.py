@@ -135,40 +135,44 @@ def test_kernel_loss_and_gradient_match_the_scan_and_finite_differences(tiny):
     """The calibration loss through the kernel and its forward-mode gradient w.r.t.
     log dvar and log w_f (fit_filter on): independent references (1) central finite
     differences of the same loss, the same seeds (h = 1e-5 in the log parameters:
-    agreement 1e-6 relative), (2) the remnant scan (RemnantModel: its own reduced ZOH
-    discretisation and K_e/K_1 solve) at the same point and seeds: the loss to 1e-9
-    relative (the two differ by rounding, 3e-12 dB in the PSD), its reverse-mode gradient
-    to 1e-7.  Not zero (dB^2 per unit log dvar)."""
+    asserted 1e-8 relative, measured 6e-11 and 7e-11), (2) the remnant scan (RemnantModel:
+    its own reduced ZOH discretisation and K_e/K_1 solve) at the same point and seeds: the
+    loss to 1e-11 relative (measured 3e-15: the two differ by rounding), the scan's
+    reverse-mode gradient to 1e-10 (measured 1.4e-14).  Not zero (dB^2 per unit log dvar)."""
     m, ref = tiny
     rw, rd = _ref_args(ref, GBAND)
     f, args = m.value_and_grad_fn(GSEEDS, fit_filter=True, mode="forward")
     theta = jnp.array(THETA)
-    v, g = f(theta, *args, rw, rd)
+    v, g = f(theta, *args, rw, rd)[:2]
     v, g = float(v), np.asarray(g)
     assert abs(g[0]) > 1.0 and abs(g[1]) > 1.0
     h = 1e-5
     for i in range(2):
         e = jnp.zeros(2).at[i].set(h)
         fd = (float(f(theta + e, *args, rw, rd)[0]) - float(f(theta - e, *args, rw, rd)[0])) / (2 * h)
-        assert g[i] == pytest.approx(fd, rel=1e-6), i
+        assert g[i] == pytest.approx(fd, rel=1e-8), i
     vs, gs = _scan_loss("1/(0)", ref, GBAND, GSEEDS)(theta)
-    assert v == pytest.approx(float(vs), rel=1e-9)
-    np.testing.assert_allclose(g, np.asarray(gs), rtol=1e-7)
+    assert v == pytest.approx(float(vs), rel=1e-11)
+    np.testing.assert_allclose(g, np.asarray(gs), rtol=1e-10)
 
 
-def test_reverse_mode_equals_forward_mode(tiny):
-    """Reverse mode (one vjp through the kernel, the scan checkpointed per DFT block)
-    gives the forward-mode gradient (independent: a different differentiation of the same
-    program) to 1e-9; without fit_filter the w_f component is exactly zero."""
+def test_reverse_mode_gradient_matches_finite_differences(tiny):
+    """Reverse mode (one vjp through the kernel, the scan checkpointed per DFT block),
+    fit_filter off: d loss / d log dvar equals the central finite difference of the same
+    loss, the same seeds (h = 1e-5: asserted 1e-8 relative; independent reference: the
+    loss's own values), and the w_f component is exactly zero (w_f held by stop_gradient).
+    Forward mode's agreement with the same differences is the test above; measured, the two
+    modes agree to 3e-16."""
     m, ref = tiny
     rw, rd = _ref_args(ref, GBAND)
     theta = jnp.array(THETA)
-    ff, fargs = m.value_and_grad_fn(GSEEDS, fit_filter=True, mode="forward")
-    vf, gf = ff(theta, *fargs, rw, rd)
     f, args = m.value_and_grad_fn(GSEEDS, fit_filter=False, mode="reverse")
-    vr, gr = f(theta, *args, rw, rd)
-    assert float(vr) == pytest.approx(float(vf), rel=1e-12)
-    assert float(gr[1]) == 0.0 and float(gr[0]) == pytest.approx(float(gf[0]), rel=1e-9)
+    v, g = f(theta, *args, rw, rd)[:2]
+    assert float(g[1]) == 0.0 and abs(float(g[0])) > 1.0
+    h = 1e-5
+    e = jnp.array([h, 0.0])
+    fd = (float(f(theta + e, *args, rw, rd)[0]) - float(f(theta - e, *args, rw, rd)[0])) / (2 * h)
+    assert float(g[0]) == pytest.approx(fd, rel=1e-8)
 
 
 def test_second_calibration_does_not_recompile(tiny):

@@ -348,29 +348,11 @@ class RemnantProblem:
 
         return f
 
-    def psd_db(self, seeds, *, dvar: float, w_f: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(omega rad/s, the normalised n_eff PSD in dB) at (dvar, w_f) on ``seeds``, through
-        the parametric build and the kernel.  A diverged seed is refused, naming it."""
-        import jax
-        import jax.numpy as jnp
-
-        dvar = check_positive("dvar", dvar)
-        w_f = check_positive("w_f", self.w_f if w_f is None else w_f)
-        keys, inp, static, n = self._prepared(seeds)
-        k = ("psd", static, n)
-        if k not in self._jit:
-            self._jit[k] = jax.jit(self._psd_fn(static, n))
-        db, ok = self._jit[k](jnp.float64(math.log(dvar)), jnp.float64(math.log(w_f)), keys, inp)
-        ok = np.asarray(ok)
-        if not ok.all():
-            raise ValueError(f"task {self.task!r}: the loop diverged for seeds {np.asarray(seeds)[~ok][:10].tolist()} "
-                             f"at dvar = {dvar}, w_f = {w_f}")
-        return self.omega, np.asarray(db)
-
     # -- the loss ------------------------------------------------------------------------
     def _loss_fn(self, static, n: int, fit_filter: bool):
-        """``loss(theta, keys, inp, ref_logw, ref_db) -> (loss, ok)``, theta = [log dvar,
-        log w_f] (w_f held by ``stop_gradient`` without ``fit_filter``)."""
+        """``loss(theta, keys, inp, ref_logw, ref_db) -> (loss, (psd_db, ok))``, theta =
+        [log dvar, log w_f] (w_f held by ``stop_gradient`` without ``fit_filter``); the loss
+        is NaN when a seed diverged (``ok`` False)."""
         import jax
         import jax.numpy as jnp
 
@@ -381,81 +363,87 @@ class RemnantProblem:
             log_wf = theta[1] if fit_filter else jax.lax.stop_gradient(theta[1])
             db, ok = psd(theta[0], log_wf, keys, inp)
             model = jnp.interp(ref_logw, logw, db[1:])
-            return jnp.mean((model - ref_db) ** 2), ok
+            return jnp.where(jnp.all(ok), jnp.mean((model - ref_db) ** 2), jnp.nan), (db, ok)
 
         return loss
 
-    def objective(self, seeds, *, fit_filter: bool = False, mode: str = "forward", remat: bool = True):
-        """``(f, args)``: ``f(theta, *args, ref_logw, ref_db)`` the loss (NaN when a seed
-        diverged), differentiable by ``jax.grad``; ``args`` the seeds' keys and the inputs.
+    def _key(self, kind, seeds, fit_filter, mode):
+        if mode not in GRAD_MODES:
+            raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
+        return (kind, tuple(np.asarray(seeds).tolist()), bool(fit_filter), mode)
 
-        ``mode='forward'``: ``f`` is a ``jax.custom_vjp`` whose derivative is one ``jax.jvp``
-        per fitted parameter (batched), so that optax's line search, which calls
-        ``jax.value_and_grad``, runs the kernel forward only.  ``mode='reverse'``: plain
-        reverse mode through the kernel (``remat``: one carry per DFT block)."""
+    def _value_and_grad(self, seeds, fit_filter: bool, mode: str):
+        """``(vg, args)``: ``vg(theta, *args, ref_logw, ref_db) -> (loss, grad, psd_db, ok)``
+        (pure jnp), forward mode (one ``jax.jvp`` per fitted parameter, batched) or reverse
+        (``jax.value_and_grad`` through the kernel, its scan checkpointed per DFT block)."""
         import jax
         import jax.numpy as jnp
 
-        if mode not in GRAD_MODES:
-            raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
-        keys, inp, static, n = self._prepared(seeds, remat=remat and mode == "reverse")
+        keys, inp, static, n = self._prepared(seeds, remat=mode == "reverse")
         loss = self._loss_fn(static, n, fit_filter)
-
-        def value(theta, keys, inp, rw, rd):
-            v, ok = loss(theta, keys, inp, rw, rd)
-            return jnp.where(jnp.all(ok), v, jnp.nan)
-
         if mode == "reverse":
-            return value, (keys, inp)
+            def vg(theta, *a):
+                (v, (db, ok)), g = jax.value_and_grad(loss, has_aux=True)(theta, *a)
+                return v, g, db, ok
+
+            return vg, (keys, inp)
         basis = jnp.eye(2)[: 2 if fit_filter else 1]
 
-        def value_and_grad(theta, *a):
-            jv = lambda t: jax.jvp(lambda th: value(th, *a), (theta,), (t,))
-            v, d = jax.vmap(jv, out_axes=(None, 0))(basis)
-            return v, jnp.zeros(2, d.dtype).at[: d.shape[0]].set(d)
+        def vg(theta, *a):
+            jv = lambda t: jax.jvp(lambda th: loss(th, *a), (theta,), (t,), has_aux=True)
+            v, d, (db, ok) = jax.vmap(jv, out_axes=(None, 0, None))(basis)
+            return v, jnp.zeros(2, d.dtype).at[: d.shape[0]].set(d), db, ok
 
-        @jax.custom_vjp
-        def f(theta, *a):
-            return value(theta, *a)
-
-        def f_fwd(theta, *a):
-            v, g = value_and_grad(theta, *a)
-            return v, g
-
-        def f_bwd(g, ct):
-            return (ct * g,) + (None,) * 4
-
-        f.defvjp(f_fwd, f_bwd)
-        return f, (keys, inp)
+        return vg, (keys, inp)
 
     def value_and_grad_fn(self, seeds, *, fit_filter: bool = False, mode: str = "forward"):
-        """``(jit(value_and_grad(f)), args)`` of :meth:`objective`, compiled once per
-        (seeds, fit_filter, mode) and problem."""
+        """``(f, args)``: the jitted ``f(theta, *args, ref_logw, ref_db) -> (loss, grad,
+        psd_db, ok)``, theta = [log dvar, log w_f], ``args`` the seeds' keys and the
+        inputs; compiled once per (seeds, fit_filter, mode) and problem.  The loss is NaN
+        when a seed diverged; ``psd_db`` is the model's PSD on :attr:`omega`."""
         import jax
 
-        f, args = self.objective(seeds, fit_filter=fit_filter, mode=mode)
-        k = ("vg", tuple(np.asarray(seeds).tolist()), bool(fit_filter), mode)
+        k = self._key("vg", seeds, fit_filter, mode)
+        vg, args = self._value_and_grad(seeds, fit_filter, mode)
         if k not in self._jit:
-            self._jit[k] = jax.jit(jax.value_and_grad(f))
+            self._jit[k] = jax.jit(vg)
         return self._jit[k], args
 
     def lbfgs_step_fn(self, seeds, *, fit_filter: bool = False, mode: str = "forward"):
-        """``(optax.lbfgs(), jitted step, args)``: ``step(theta, state, *args, ref_logw,
-        ref_db) -> (theta, state, loss)``, one L-BFGS iteration with optax's zoom line search
-        (strong Wolfe) on the loss, which is NaN when any seed's loop diverged (the line
-        search then backs off).  Compiled once per (seeds, fit_filter, mode) and problem."""
+        """``(optax.lbfgs(), jitted step, args)``: ``step(theta, state, value, grad, *args,
+        ref_logw, ref_db) -> (theta, state)``, one L-BFGS iteration with optax's zoom line
+        search (strong Wolfe) from ``value``, ``grad`` at ``theta`` (what
+        ``optax.value_and_grad_from_state`` gives: the state's, or at the first iteration
+        :meth:`value_and_grad_fn`'s, so that the step holds one copy of the kernel, in its
+        line search).  The loss is NaN when a seed diverged (the line search then backs
+        off).  In forward mode the line search differentiates a ``jax.custom_vjp`` whose
+        derivative is the batched ``jax.jvp``: optax calls ``jax.value_and_grad``, and the
+        kernel runs forward only.  Compiled once per (seeds, fit_filter, mode) and problem."""
         import jax
         import optax
 
-        f, args = self.objective(seeds, fit_filter=fit_filter, mode=mode)
-        k = ("lbfgs", tuple(np.asarray(seeds).tolist()), bool(fit_filter), mode)
+        k = self._key("lbfgs", seeds, fit_filter, mode)
         opt = optax.lbfgs()
+        vg, args = self._value_and_grad(seeds, fit_filter, mode)
         if k not in self._jit:
-            def step(theta, state, *a):
+            if mode == "forward":
+                @jax.custom_vjp
+                def f(theta, *a):
+                    return vg(theta, *a)[0]
+
+                def f_fwd(theta, *a):
+                    v, g, _, _ = vg(theta, *a)
+                    return v, g
+
+                f.defvjp(f_fwd, lambda g, ct: (ct * g,) + (None,) * 4)
+            else:
+                def f(theta, *a):
+                    return vg(theta, *a)[0]
+
+            def step(theta, state, value, grad, *a):
                 fa = lambda p: f(p, *a)
-                value, grad = optax.value_and_grad_from_state(fa)(theta, state=state)
                 updates, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=fa)
-                return optax.apply_updates(theta, updates), state, value
+                return optax.apply_updates(theta, updates), state
 
             self._jit[k] = jax.jit(step)
         return opt, self._jit[k], args
@@ -549,6 +537,7 @@ def calibrate(problem: RemnantProblem, reference: Reference, *, band=DEFAULT_BAN
         if progress is not None:
             progress(it, float(loss), dv, wf)
 
+    vg, args = problem.value_and_grad_fn(seed_arr, fit_filter=fit_filter, mode=mode)
     done = 0
     if optimizer == "lbfgs" and iterations > 0:
         import jax
@@ -557,20 +546,23 @@ def calibrate(problem: RemnantProblem, reference: Reference, *, band=DEFAULT_BAN
         # strong dtypes, as the jitted step returns them: one compile, not two
         state = jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype), opt.init(theta))
         for it in range(iterations):
-            new, state, value = step(theta, state, *args, *ref_args)
+            value = optax.tree_utils.tree_get(state, "value")
+            grad = optax.tree_utils.tree_get(state, "grad")
+            if not np.isfinite(float(value)):  # as optax.value_and_grad_from_state: evaluate (the first iteration)
+                value, grad = vg(theta, *args, *ref_args)[:2]
             if it == 0:
                 record(0, float(value), np.asarray(theta))
+            theta_old = np.asarray(theta)
+            theta, state = step(theta, state, value, grad, *args, *ref_args)
             done = it + 1
-            theta_old, theta = np.asarray(theta), new
             record(done, float(optax.tree_utils.tree_get(state, "value")), np.asarray(theta))
             if np.max(np.abs(np.asarray(theta) - theta_old)) < xtol:
                 break
     else:
-        f, args = problem.value_and_grad_fn(seed_arr, fit_filter=fit_filter, mode=mode)
         opt = optax.adam(learning_rate)
         state = opt.init(theta)
         for it in range(iterations + 1):
-            loss, g = f(theta, *args, *ref_args)
+            loss, g = vg(theta, *args, *ref_args)[:2]
             record(it, float(loss), np.asarray(theta))
             if it == iterations:
                 break
@@ -600,12 +592,26 @@ def calibrate(problem: RemnantProblem, reference: Reference, *, band=DEFAULT_BAN
 
 # -- what the calibration figure draws ------------------------------------------------------
 def calibration_psds(problem: RemnantProblem, reference: Reference, result: dict) -> dict:
-    """The model's PSD before and after a calibration (on its seeds, through the kernel),
-    with the reference: the arrays :func:`jaxfid.plots.calibration.plot_calibration` draws."""
+    """The model's PSD before and after a calibration (on its seeds, through the kernel:
+    the calibration's own compiled function), with the reference: the arrays
+    :func:`jaxfid.plots.calibration.plot_calibration` draws.  A diverged seed is refused."""
+    import jax.numpy as jnp
+
     seeds = np.arange(result["seeds"]["start"], result["seeds"]["start"] + result["seeds"]["count"])
     w0 = result.get("w_f0", result.get("w_f_fixed"))
     w1 = result.get("w_f", w0)
-    om, db0 = problem.psd_db(seeds, dvar=result["dvar0"], w_f=w0)
-    _, db1 = problem.psd_db(seeds, dvar=result["dvar"], w_f=w1)
-    return {"omega": om, "psd_db_before": db0, "psd_db_after": db1, "reference_omega": reference.omega,
+    lo, hi = result["band"]
+    sel = (reference.omega >= lo) & (reference.omega <= hi)
+    ref_args = (jnp.asarray(np.log(reference.omega[sel])), jnp.asarray(reference.psd_db[sel]))
+    mode = result.get("gradient", "forward").split()[0]
+    vg, args = problem.value_and_grad_fn(seeds, fit_filter=bool(result["fit_filter"]), mode=mode)
+    dbs = []
+    for dv, wf in ((result["dvar0"], w0), (result["dvar"], w1)):
+        _, _, db, ok = vg(jnp.array([math.log(dv), math.log(wf)]), *args, *ref_args)
+        ok = np.asarray(ok)
+        if not ok.all():
+            raise ValueError(f"task {problem.task!r}: the loop diverged for seeds {seeds[~ok][:10].tolist()} at "
+                             f"dvar = {dv}, w_f = {wf}")
+        dbs.append(np.asarray(db))
+    return {"omega": problem.omega, "psd_db_before": dbs[0], "psd_db_after": dbs[1], "reference_omega": reference.omega,
             "reference_psd_db": reference.psd_db}
