@@ -186,8 +186,11 @@ def test_second_calibration_does_not_recompile(tiny):
     assert step._cache_size() == 1
     assert r1["loss"] < r1["loss_initial"] and r2["loss"] < r2["loss_initial"]
     assert r1["task"] == "remnant_rate" and r1["gradient"].startswith("forward")
-    # Adam, the optional optimizer, also lowers the loss (the gradient tests' compiled function)
-    r3 = C.calibrate(m, ref, dvar0=1.0, optimizer="adam", learning_rate=0.1, fit_filter=True, **kw)
+    # Adam, the optional optimizer, also lowers the loss (the compiled loss and gradient L-BFGS
+    # started from: no further compile)
+    r3 = C.calibrate(m, ref, dvar0=1.0, optimizer="adam", learning_rate=0.1, **kw)
+    vg, _ = m.value_and_grad_fn(GSEEDS)
+    assert vg._cache_size() == 1
     assert r3["loss"] < r3["loss_initial"] and r3["optimizer"].startswith("adam")
 
 

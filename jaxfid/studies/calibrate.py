@@ -1,8 +1,10 @@
 """Calibration of the visual cue model against remnant spectra (SPEC 10; paper Figs. 5-6).
 
 Fits log(dvar) -- and with ``fit_filter`` log(w_f), the break frequency of the cue noise
-filter -- with optax (L-BFGS by default, Adam as an option) through the differentiable scan of :mod:`jaxfid.studies.remnant`, so
-that the model's normalised effective-remnant PSD (dB) matches a reference curve:
+filter -- with optax (L-BFGS by default, Adam as an option) through the study kernel
+(:class:`RemnantProblem`: the remnant task of ``jaxfid remnant`` rebuilt by the parametric
+build at (dvar, w_f) and run by :func:`jaxfid.kernel.rollout.rollout`), so that the model's
+normalised effective-remnant PSD (dB) matches a reference curve:
 
     loss(theta) = mean_i (model_db(omega_i) - ref_db(omega_i))^2,  omega_i in band
 
@@ -10,8 +12,8 @@ over the reference's own frequencies in the band (default 0.3-10 rad/s), the mod
 interpolated linearly in log omega.  Common random numbers: the same noise keys every
 iteration; calibration seeds start at 1_000_000 [R], disjoint from the reference seeds
 0, 1, ... that ``jaxfid remnant`` uses by default (checked when a reference states its
-seeds).  The loss and its gradient (and, for L-BFGS, the line search around them) are
-one jitted function, compiled once per shape.
+seeds).  The loss and its gradient (forward mode by default) are one jitted function and
+the L-BFGS step with its line search another, each compiled once per problem and seed set.
 
 Reference spectra are CSV files ``omega_rad_s,psd_db`` with '#' header lines stating
 provenance, sidedness, units and normalisation (:func:`read_reference`).  Shipped:
