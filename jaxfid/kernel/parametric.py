@@ -199,12 +199,43 @@ class ParametricSystem:
         B = Bc[:, cols]
         D = D[:, cols]
         Ad, Bd = _zoh(Ac, B, self.cfg.dt)
+        pC, pD = _platform_jnp(blocks, wr, C, D)
         dv = wr["dvar0"]
         if wr["dvar_names"]:
             dv = jnp.stack([th[nm] if nm in th else dv[i] for i, nm in enumerate(wr["dvar_names"])])
         else:
             dv = jnp.asarray(dv)
-        return _fused(self.model, self.layout.n, Ad, Bd, C, D, dv)
+        return _fused(self.model, self.layout.n, Ad, Bd, C, D, dv, pC, pD)
+
+
+def _platform_jnp(blocks, wr, C, D):
+    """The platform excursions' rows ``(C_plat, D_plat)`` over the core's states and (ordered)
+    inputs, in jnp (:func:`jaxfid.task.platform.platform_rows`): order 0 the felt signal's own
+    row of the assembled core; order j the motion filter's states times ``C_W A_W^-j`` of
+    its (parameterised) realisation, no feedthrough; a quantity that is not available, or
+    a filter without states (W = 0), a zero row."""
+    spec = wr["platform"]
+    n, m = C.shape[1], D.shape[1]
+    rows_c, rows_d = [], []
+    for kind, arg, order in spec:
+        if kind == "felt":
+            rows_c.append(C[arg])
+            rows_d.append(D[arg])
+            continue
+        rc = jnp.zeros((n,), C.dtype)
+        if kind == "filter":
+            a, _, c, _ = blocks[arg]
+            (x0, x1), _, _ = wr["offsets"][arg]
+            Ai = jnp.linalg.inv(jnp.asarray(a))
+            row = jnp.asarray(c, C.dtype)
+            for _ in range(order):
+                row = row @ Ai
+            rc = rc.at[x0:x1].set(row[0])
+        rows_c.append(rc)
+        rows_d.append(jnp.zeros((m,), D.dtype))
+    if not spec:
+        return jnp.zeros((0, n)), jnp.zeros((0, m))
+    return jnp.stack(rows_c), jnp.stack(rows_d)
 
 
 def _assemble_jnp(blocks, wr):
@@ -233,9 +264,10 @@ def _assemble_jnp(blocks, wr):
     return Ac, Bc, C, D
 
 
-def _fused(md: DiscreteModel, N: int, Ad, Bd, C, D, dvar) -> DiscreteSystem:
+def _fused(md: DiscreteModel, N: int, Ad, Bd, C, D, dvar, pC=None, pD=None) -> DiscreteSystem:
     """:meth:`jaxfid.discrete.DiscreteModel.system` (states padded to ``N``) in jnp, with a
-    leading configuration axis of 1."""
+    leading configuration axis of 1; with ``pC``, ``pD`` (:func:`_platform_jnp`) its
+    platform map ``Mplat`` too (the numpy build's, as a function of the parameters)."""
     lay = md.layout
     n, m = lay.n, lay.m
     Cw = C[np.array(md.wf_in_rows, int)] if md.wf_in_rows else jnp.zeros((0, n))
@@ -266,8 +298,12 @@ def _fused(md: DiscreteModel, N: int, Ad, Bd, C, D, dvar) -> DiscreteSystem:
     t = jnp.zeros((N, rows.size)).at[:n].set(C[rows].T)
     Mrec = jnp.concatenate([t, D[rows].T], axis=0)
     one = lambda a: jnp.asarray(a)[None]
+    Mplat = None
+    if pC is not None:
+        npl = pC.shape[0]
+        Mplat = jnp.zeros((N + m, npl)).at[:n].set(pC.T).at[N:].set(pD.T)
     return DiscreteSystem(one(M), tuple(one(h) for h in Mh), one(md.n_wf), one(md.n_rf), one(dvar), one(Cwp),
-                          one(Mrec))
+                          one(Mrec), None if Mplat is None else one(Mplat))
 
 
 def build_parametric(cfg: SimConfig) -> ParametricSystem:
@@ -329,10 +365,28 @@ def build_parametric(cfg: SimConfig) -> ParametricSystem:
             if g.shape != ref.shape or not np.allclose(g, ref, rtol=1e-12, atol=1e-14):
                 raise RuntimeError(f"parametric: block {names[bi]!r}: the jnp realisation's {what} {g.tolist()} differs "
                                    f"from python-control's {ref.tolist()}")
+    # the platform excursions (jaxfid.task.platform.platform_rows): where each row comes from
+    plat = []
+    for pq in model.platform:
+        if not pq.available:
+            plat.append(("zero", None, pq.order))
+        elif pq.order == 0:
+            felt = {mc.name: mc.felt for mc in task.motion}[pq.channel]
+            plat.append(("felt", core.index(felt), 0))
+        else:
+            bi = names.index(f"W.{pq.channel}")
+            plat.append(("filter" if mats[bi][0].shape[0] else "zero", bi, pq.order))
     chans = task.cue_channels
     dvar_names = tuple(f"dvar_{chans[c]}" for c in model.layout.hold_channels) if (cfg.cues and cfg.noise) else ()
     wiring = dict(blocks=mats, offsets=offsets, block_names=names, param_blocks=param_blocks, nl=nl, n=x0, nw=w0,
-                  Sl=S[:, :nl], Su=S[:, nl:], cols=cols, dvar0=np.asarray(model.dvar, float), dvar_names=dvar_names)
+                  Sl=S[:, :nl], Su=S[:, nl:], cols=cols, dvar0=np.asarray(model.dvar, float), dvar_names=dvar_names, platform=tuple(plat))
+    if plat:  # the jnp platform rows at cfg's values equal the numpy build's (jaxfid.task.platform)
+        Cn = np.asarray(core.C, float)
+        pC, pD = _platform_jnp(mats, wiring, jnp.asarray(Cn), jnp.asarray(np.asarray(core.D, float)[:, cols]))
+        for got, ref, what in ((pC, model.plat_C, "C"), (pD, model.plat_D, "D")):
+            got, ref = np.asarray(got), np.asarray(ref, float)
+            if got.shape != ref.shape or not np.allclose(got, ref, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(ref).max())):
+                raise RuntimeError(f"parametric: the platform rows' {what} differ from jaxfid.task.platform.platform_rows'")
     if len(port_sig) + len(core.externals) != S.shape[1] - nl:
         raise RuntimeError("parametric: unexpected signal count")
     return ParametricSystem(cfg, model, layout, reference, values, wiring)

@@ -32,11 +32,58 @@ import numpy as np
 
 from ..config import SimConfig, whole_steps
 
-__all__ = ["GradientResult", "GradientProblem", "metric_and_gradient", "DELAY_PARAMETERS", "METRICS", "MODES"]
+__all__ = ["GradientResult", "GradientProblem", "metric_and_gradient", "platform_statistics", "DELAY_PARAMETERS",
+           "METRICS", "MODES", "PLATFORM_STATS", "SMOOTH_TEMPERATURE"]
 
 DELAY_PARAMETERS = ("del_m", "del_v")
 METRICS = ("metric", "metric_paper")
 MODES = ("forward", "reverse")
+#: the seed-aggregated statistics of each platform excursion (:func:`platform_statistics`)
+PLATFORM_STATS = ("max", "rms", "smooth_max")
+#: [R] the log-sum-exp temperature of ``smooth_max``, relative to the excursion's own max
+#: over the seeds: smooth_max - max lies in [0, T max log(seeds)] (0.02: at most 5.5% above
+#: the max at 16 seeds, 8.3% at 64); a smaller T follows the max more closely and switches
+#: between seeds more abruptly
+SMOOTH_TEMPERATURE = 0.02
+
+
+def platform_statistics(pmax, psq, ok, steps: int, temperature: float = SMOOTH_TEMPERATURE, scale=None):
+    """The seed-aggregated platform statistics in jnp, differentiable: ``(max, rms,
+    smooth_max)``, each (n_platform,), of the per-seed maxima ``pmax`` (B, n_platform) and
+    sums of squares ``psq`` over ``steps`` steps, over the seeds ``ok`` (B,) bool.
+
+    * ``max``: the largest per-seed max |.| (the worst seed; what a ``{max}`` limit holds
+      for, :func:`jaxfid.estimate.platform.platform_row`).  Not smooth: a.e. its derivative
+      is the arg-max seed's, and each per-seed max's derivative is that of |excursion| at
+      its own arg-max step (the kernel's running ``jnp.maximum``; ties, of measure zero,
+      split the derivative).
+    * ``rms``: sqrt(mean over seeds of the per-seed mean square): smooth where it is > 0.
+    * ``smooth_max``: the log-sum-exp over the seeds of the per-seed maxima,
+      ``M + tau log sum_s exp((v_s - M)/tau)``, ``M`` the max (a shift: the value does not
+      depend on it), the temperature ``tau = temperature * scale`` with ``temperature`` [R]
+      relative and ``scale`` (n_platform,) a fixed scale of each excursion (a limit's value):
+      an upper bound of the max (by at most ``tau log(seeds)``) whose derivative is the
+      softmax-weighted mean of the seeds' derivatives, continuous where the arg-max seed
+      changes.  Without ``scale`` the max at the point is the scale, held constant in the
+      derivative (then the derivative is that of the log-sum-exp at that fixed
+      temperature, not of the re-scaled function: they differ by O(temperature)); so too
+      for an excursion whose ``scale`` is NaN.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    if not temperature > 0:
+        raise ValueError(f"temperature: must be > 0, got {temperature!r}")
+    okj = jnp.asarray(ok, bool)[:, None]
+    w = jnp.asarray(ok, float)[:, None]
+    mx = jnp.max(jnp.where(okj, pmax, -jnp.inf), axis=0)
+    ms = jnp.sum(w * psq, axis=0) / (jnp.sum(w) * steps)
+    rms = jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), 0.0)  # no 0 * inf at an excursion that is 0
+    M = jax.lax.stop_gradient(mx)
+    sc = M if scale is None else jnp.where(jnp.isnan(jnp.asarray(scale, float)), M, jnp.asarray(scale, float))
+    Ts = temperature * jnp.where(sc > 0, sc, 1.0)
+    sm = M + Ts * jnp.log(jnp.sum(jnp.exp(jnp.where(okj, (pmax - M) / Ts, -jnp.inf)), axis=0))
+    return mx, rms, sm
 
 
 class GradientResult(NamedTuple):
@@ -46,7 +93,10 @@ class GradientResult(NamedTuple):
     parameters' values at the point; delay_differences : ``{"del_m": (m(+1 step) - m,
     m - m(-1 step)), ...}`` for the delays asked for (None for a side that does not exist:
     a negative delay); per_axis : ``{axis: value}`` (``metric`` only); stable_seeds : the
-    records used; unstable_fraction : the simulated verdict's; timing : seconds.
+    records used; unstable_fraction : the simulated verdict's; timing : seconds;
+    platform : with ``GradientProblem(platform=True)``, the platform excursions and their
+    derivatives from the same pass (:func:`platform_statistics`, ``docs/gradients.md``,
+    "Platform excursions"), else None.
     """
 
     value: float
@@ -60,6 +110,7 @@ class GradientResult(NamedTuple):
     stable_seeds: int = 0
     unstable_fraction: float = 0.0
     timing: dict | None = None
+    platform: dict | None = None
 
 
 def _seeds(seeds) -> np.ndarray:
@@ -81,6 +132,7 @@ class GradientProblem:
 
     def __init__(self, cfg: SimConfig, seeds, *, nominal: SimConfig | None = None, metric: str = "metric",
                  omega=None, band=None, tile: int | None = -1, remat: bool = True, devices: int | None = None,
+                 platform: bool = False, temperature: float = SMOOTH_TEMPERATURE, platform_scale: dict | None = None,
                  _nominal_arrays=None):
         import jax
         import jax.numpy as jnp
@@ -124,11 +176,22 @@ class GradientProblem:
         s = np.concatenate([self.seeds, np.repeat(self.seeds[-1:], n_pad - n)]) if n_pad > n else self.seeds
         self._n, self._n_pad = n, n_pad
         self._keys = put_seeds(np.asarray(seed_keys(s, lay.hold_channels))[None], mesh)
-        self._inp = put_replicated(shared_inputs(commands_for(cfg), cfg.dt, lay.period, jnp.float64), mesh)
+        cmds = commands_for(cfg)
+        self._steps = int(cmds.time.size)
+        self._inp = put_replicated(shared_inputs(cmds, cfg.dt, lay.period, jnp.float64), mesh)
         self._sets = jnp.zeros(1, jnp.int32)
         self._static = kernel_static(lay, self.ps.reference, omega=self.omega, dt=cfg.dt, bound=cfg.bound,
                                      clip=cfg.clip, tile=tile_, mesh=mesh, remat=remat,
-                                     welch=kernel_welch(self.welch, cfg, self.band))
+                                     welch=kernel_welch(self.welch, cfg, self.band), platform=bool(platform))
+        # the platform excursions (issue 16 item 2) as outputs of the same pass: their names, availability
+        self.platform = tuple(self.ps.model.platform) if platform else None
+        if platform and not self.platform:
+            raise ValueError(f"platform: the task {task.name!r} has no motion channel with a platform kind")
+        if not temperature > 0:
+            raise ValueError(f"temperature: must be > 0, got {temperature!r}")
+        self.temperature = float(temperature)
+        self._npl = len(self.platform) if platform else 0
+        self._scale = self._check_scale(platform_scale)  # smooth_max's temperature scale (platform_statistics)
         self._rollout = rollout
         self._sysf = jax.jit(self.ps.system)
         self._jit = {}  # (kind, names) -> jitted function: one compile each per problem
@@ -160,10 +223,75 @@ class GradientProblem:
         def f(x):
             sys = self._sysf({k: x[i] for i, k in enumerate(names)})
             red, _ = self._rollout(self._static, sys, self._keys, self._inp, self._sets)
-            out = (red.dft[0, :n],) if self.welch is None else (red.dft[0, :n], red.welch_cu[0, :n], red.welch_cc[0, :n])
-            return out, (red.alive[0, :n], red.env[0, :n])
+            return self._outputs(red), (red.alive[0, :n], red.env[0, :n])
 
         return f
+
+    def _outputs(self, red) -> tuple:
+        """The differentiated outputs of a rollout: the DFTs (and Welch spectra), then, with
+        the platform on, the per-seed maxima and sums of squares of the excursions."""
+        n = self._n
+        out = (red.dft[0, :n],) if self.welch is None else (red.dft[0, :n], red.welch_cu[0, :n], red.welch_cc[0, :n])
+        if self._npl and red.plat_max is not None:
+            out = out + (red.plat_max[0, :n], red.plat_sq[0, :n])
+        return out
+
+    def _check_scale(self, platform_scale) -> dict | None:
+        if not platform_scale:
+            return None
+        if not self._npl:
+            raise ValueError("platform_scale: the problem was built without the platform (platform=True)")
+        known = [q.name for q in self.platform]
+        bad = [k for k in platform_scale if k not in known]
+        if bad:
+            raise ValueError(f"platform_scale: unknown excursion(s) {bad}; the configuration has {known}")
+        for k, v in platform_scale.items():
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"platform_scale.{k}: must be a finite number > 0, got {v!r}")
+        return {k: float(v) for k, v in platform_scale.items()}
+
+    def _stats_fn(self, ok, scale=None):
+        """``(pmax, psq) -> (3, n_platform)``: :func:`platform_statistics` stacked (``scale``:
+        ``{excursion: value}``, default the problem's ``platform_scale``)."""
+        import jax.numpy as jnp
+
+        scale = self._scale if scale is None else scale
+        sc = None if scale is None else \
+            np.array([float(scale.get(q.name, np.nan)) for q in self.platform])  # NaN: the max at the point
+        return lambda pm, sq: jnp.stack(platform_statistics(pm, sq, ok, self._steps, self.temperature, sc))
+
+    def _platform_out(self, names, out, ok, dout=None, dstats=None, scale=None) -> dict | None:
+        """``GradientResult.platform``: per quantity its availability and unit; the per-seed
+        max and RMS (and, forward mode, their derivatives per seed); the seed-aggregated
+        statistics (:func:`platform_statistics`) and their gradients ``dstats`` (3, P, n_platform)."""
+        if not self._npl:
+            return None
+        import jax.numpy as jnp
+
+        pmax, psq = np.asarray(out[-2]), np.asarray(out[-1])
+        steps = self._steps
+        prms = np.sqrt(psq / steps)
+        scale = self._scale if scale is None else scale
+        stats = [np.asarray(a) for a in self._stats_fn(ok, scale)(jnp.asarray(pmax), jnp.asarray(psq))]
+        res = {"names": [q.name for q in self.platform], "available": [bool(q.available) for q in self.platform],
+               "units": [q.unit for q in self.platform], "temperature": self.temperature, "steps": steps,
+               "scale": dict(scale or {}),
+               "seeds_used": ok.copy(), "per_seed": {"max": pmax, "rms": prms}}
+        if dout is not None:  # forward mode: per-seed tangents (P, B, n_platform)
+            dmx, dsq = np.asarray(dout[-2]), np.asarray(dout[-1])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                drms = np.where(prms > 0, dsq / (2.0 * steps * np.where(prms > 0, prms, 1.0)), 0.0)
+            res["per_seed"].update(d_max={k: dmx[i] for i, k in enumerate(names)},
+                                   d_rms={k: drms[i] for i, k in enumerate(names)})
+        for j, st in enumerate(PLATFORM_STATS):
+            res[st] = {q.name: (float(stats[j][i]) if q.available else None) for i, q in enumerate(self.platform)}
+            res[f"grad_{st}"] = {q.name: ({k: float(dstats[j][p, i]) for p, k in enumerate(names)} if q.available
+                                          else None) for i, q in enumerate(self.platform)}
+        bad = [(st, q, k) for st in PLATFORM_STATS for q, g in res[f"grad_{st}"].items() if g
+               for k, v in g.items() if not math.isfinite(v)]
+        if bad:
+            raise ValueError("; ".join(f"{k}: the derivative of the platform {st} of {q} is not finite" for st, q, k in bad[:5]))
+        return res
 
     def _mask(self, alive, env) -> tuple:
         from ..estimate.stability import simulated_verdict
@@ -239,7 +367,7 @@ class GradientProblem:
                               {**self.timing, f"{mode}_s": time.perf_counter() - t0})
 
     # -- public ----------------------------------------------------------------------
-    def value(self, theta: dict | None = None) -> GradientResult:
+    def value(self, theta: dict | None = None, *, platform_scale: dict | None = None) -> GradientResult:
         """The metric at ``theta`` (no derivative): one forward run (the jitted system,
         then the kernel's own executable, shared by every problem of the same layout)."""
         t0 = time.perf_counter()
@@ -248,15 +376,18 @@ class GradientProblem:
         full = dict(self.ps.values)
         full.update({k: float(x[i]) for i, k in enumerate(names)})
         sys = self._sysf({k: np.float64(v) for k, v in full.items()})  # one structure: one compile
-        return self._value_of(self._static, sys, names, x, t0)
+        return self._value_of(self._static, sys, names, x, t0, self._check_scale(platform_scale))
 
-    def _value_of(self, static, sys, names, x, t0):
+    def _value_of(self, static, sys, names, x, t0, scale=None):
         n = self._n
         red, _ = self._rollout(static, sys, self._keys, self._inp, self._sets)
-        out = (red.dft[0, :n],) if self.welch is None else (red.dft[0, :n], red.welch_cu[0, :n], red.welch_cc[0, :n])
+        out = self._outputs(red)
         ok, uf = self._mask(red.alive[0, :n], red.env[0, :n])
         mv = self._metric_fn(ok)(out)
-        return self._finish(names, x, out, (ok, uf), mv, [], "value", t0)
+        res = self._finish(names, x, out, (ok, uf), mv, [], "value", t0)
+        if self._npl and red.plat_max is not None:
+            res = res._replace(platform=self._platform_out((), out, ok, dstats=np.zeros((3, 0, self._npl)), scale=scale))
+        return res
 
     def _tangents(self, names, x, T):
         import jax
@@ -272,9 +403,13 @@ class GradientProblem:
             self._jit[key] = jax.jit(fwd)
         return self._jit[key](x, T)
 
-    def forward(self, names: Sequence[str], theta: dict | None = None) -> GradientResult:
+    def forward(self, names: Sequence[str], theta: dict | None = None, *,
+                platform_scale: dict | None = None) -> GradientResult:
         """d metric / d each of ``names`` by forward mode: one ``jax.jvp`` per parameter,
-        batched (``vmap`` over the tangents: the primal is computed once)."""
+        batched (``vmap`` over the tangents: the primal is computed once).  With the platform
+        on, the excursions' per-seed values and derivatives and their statistics'
+        gradients come from the same tangents (``GradientResult.platform``;
+        ``platform_scale`` overrides the problem's for this call: no recompile)."""
         import jax
         import jax.numpy as jnp
 
@@ -294,11 +429,22 @@ class GradientProblem:
                 fin &= np.isfinite(np.asarray(d[i])).reshape(self._n, -1).all(axis=1)
             return self.seeds[ok & ~fin].tolist()
 
-        return self._finish(names, x, out, (ok, uf), mv, grads, "forward", t0, blame)
+        res = self._finish(names, x, out, (ok, uf), mv, grads, "forward", t0, blame)
+        if self._npl:  # the platform statistics' derivatives: the same tangents, through platform_statistics
+            scale = self._check_scale(platform_scale) or self._scale
+            sf = self._stats_fn(ok, scale)
+            _, dst = jax.vmap(lambda a, b: jax.jvp(sf, (out[-2], out[-1]), (a, b)))(dout[-2], dout[-1])
+            res = res._replace(platform=self._platform_out(names, out, ok, dout, np.moveaxis(np.asarray(dst), 1, 0),
+                                                           scale),
+                               timing={**res.timing, "forward_s": time.perf_counter() - t0})
+        return res
 
-    def reverse(self, names: Sequence[str], theta: dict | None = None) -> GradientResult:
+    def reverse(self, names: Sequence[str], theta: dict | None = None, *,
+                platform_scale: dict | None = None) -> GradientResult:
         """The gradient by reverse mode: one ``jax.vjp`` (the forward run keeps one carry
-        per DFT block, ``jax.checkpoint``; the backward pass recomputes each block)."""
+        per DFT block, ``jax.checkpoint``; the backward pass recomputes each block).  With
+        the platform on, one more backward pass of the same vjp per available excursion
+        and statistic (the per-seed derivatives are forward mode's only)."""
         import jax
         import jax.numpy as jnp
 
@@ -316,6 +462,20 @@ class GradientProblem:
         mv = mfn(out)
         g_out = jax.grad(lambda o: mfn(o)[0])(out)
         (gx,) = bwd(vjp_fn, g_out)
+        dstats = None
+        scale = self._check_scale(platform_scale) or self._scale
+        if self._npl:  # one more backward pass per available excursion statistic (cotangent on its outputs)
+            sf = self._stats_fn(ok, scale)
+            _, svjp = jax.vjp(sf, out[-2], out[-1])
+            dstats = np.zeros((3, len(names), self._npl))
+            zero = tuple(jnp.zeros_like(o) for o in out[:-2])
+            for j in range(3):
+                for i, q in enumerate(self.platform):
+                    if not q.available:
+                        continue
+                    ct = svjp(jnp.zeros((3, self._npl)).at[j, i].set(1.0))
+                    (gs,) = bwd(vjp_fn, zero + tuple(ct))
+                    dstats[j, :, i] = np.asarray(gs)
 
         def blame(i):  # only on a non-finite gradient: the tangents of that parameter, per seed
             e = jnp.zeros((1, len(names))).at[0, i].set(1.0)
@@ -325,7 +485,11 @@ class GradientProblem:
                 fin &= np.isfinite(np.asarray(d[0])).reshape(self._n, -1).all(axis=1)
             return self.seeds[ok & ~fin].tolist()
 
-        return self._finish(names, x, out, (ok, uf), mv, np.asarray(gx), "reverse", t0, blame)
+        res = self._finish(names, x, out, (ok, uf), mv, np.asarray(gx), "reverse", t0, blame)
+        if self._npl:
+            res = res._replace(platform=self._platform_out(names, out, ok, None, dstats, scale),
+                               timing={**res.timing, "reverse_s": time.perf_counter() - t0})
+        return res
 
     def delay_difference(self, name: str) -> tuple:
         """``(m(+1 step) - m, m - m(-1 step))`` of delay ``name`` (``del_m``, ``del_v``): one
