@@ -140,3 +140,30 @@ def test_cli_refuses_bad_input_before_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "limits.vertical.displacement: a platform limit must be > 0 (ft), got -0.6" in err
     assert not out.exists()
+
+
+def test_lagrangian_descent_reaches_the_constrained_minimum():
+    """The augmented Lagrangian (limits with gradients) on the same analytic problem: min
+    (a - 3)^2 + (b - 1)^2 over [0, 5]^2 subject to a <= 2.  KKT: the minimum (2, 1), the
+    limit active with the multiplier lambda = -df/da = 2 of a <= 2, i.e. 2 x 2 = 4 of the
+    normalised limit c = a/2 - 1 <= 0 (the multiplier is independent of the [0, 1] scaling).
+    From a feasible and from an infeasible start; the point returned meets the limit."""
+    from jaxfid.studies.tune import descend_lagrangian
+
+    ev = lambda x: ((x["a"] - 3) ** 2 + (x["b"] - 1) ** 2, {"a": 2 * (x["a"] - 3), "b": 2 * (x["b"] - 1)},
+                    {"a": (x["a"], x["a"], {"a": 1.0, "b": 0.0})})
+    bounds = {"a": (0.0, 5.0), "b": (0.0, 5.0)}
+    for method, lr, its in (("adam", 0.02, 150), ("lbfgs", 1.0, 15)):
+        for x0 in ({"a": 1.0, "b": 4.0}, {"a": 4.0, "b": 4.0}):
+            r = descend_lagrangian(ev, x0, bounds, {"a": 2.0}, method=method, learning_rate=lr, iterations=its,
+                                   penalty=10.0, tolerance=1e-12)
+            assert r["feasible_found"] and r["x"]["a"] <= 2.0
+            assert abs(r["x"]["a"] - 2.0) < 0.03 and abs(r["x"]["b"] - 1.0) < 0.03, (method, x0, r["x"])
+            assert r["multipliers"]["a"] == pytest.approx(4.0, rel=0.1), (method, x0, r["multipliers"])
+            assert all("multipliers" in it for it in r["iterates"])
+    with pytest.raises(TuneError, match=r"optimiser\.constraints: expected one of \['backtrack', 'lagrangian'\]"):
+        resolve_tune(_with("optimiser", {"constraints": "penalty"}))
+    with pytest.raises(TuneError, match=r"optimiser\.penalty: must be > 0"):
+        resolve_tune(_with("optimiser", {"constraints": "lagrangian", "penalty": 0.0}))
+    with pytest.raises(TuneError, match=r"optimiser\.penalty, optimiser\.temperature: only with"):
+        resolve_tune(_with("optimiser", {"penalty": 5.0}))

@@ -7,7 +7,14 @@ a cue channel's noise variance, the cue filter's frequency) inside their bounds,
 to platform limits (a channel's excursion, :mod:`jaxfid.task.platform`: its max |.| or RMS
 over the run, the worst optimisation seed's value for a max).
 
-Method [R]: projected descent with a derivative-free feasibility step.  The metric's
+Two methods for the limits (``[optimiser] constraints``; ``docs/tune.md``):
+``"backtrack"`` (the default, below) and ``"lagrangian"`` (:func:`descend_lagrangian`: an
+augmented Lagrangian on the limits' own gradients, which the gradient pass returns with the
+metric's, :class:`jaxfid.studies.gradient.GradientProblem` ``platform=True``; no simulation
+besides the gradient passes; the best iterate feasible on the optimisation seeds is kept and
+the same fresh-seed check follows).
+
+Method "backtrack" [R]: projected descent with a derivative-free feasibility step.  The metric's
 gradient comes from the differentiable kernel (:func:`jaxfid.studies.gradient.metric_and_gradient`,
 forward mode, the optimisation seeds held fixed); the optimiser is optax (``adam`` on the
 parameters scaled to [0, 1] by their bounds, or the ``lbfgs`` direction,
@@ -15,9 +22,9 @@ parameters scaled to [0, 1] by their bounds, or the ``lbfgs`` direction,
 (projection) and then *backtracked by bisection towards the current point* until every
 limit holds on the optimisation seeds, evaluated by simulation (at most ``backtracks``
 halvings; no feasible fraction: the step is rejected).  So every accepted iterate is
-feasible on the optimisation seeds.  Why not a penalty on the limits' gradients: a limit
-is a maximum over seeds and steps (non-smooth, its gradient one seed's one step), and the
-gradient API differentiates the metric only; the bisection needs nothing but simulations.
+feasible on the optimisation seeds.  (A limit is a maximum over seeds and steps: its
+gradient is one seed's one step; the "lagrangian" method uses a log-sum-exp over the seeds
+instead, an upper bound of the max.)
 A start that violates a limit is first moved, by bisection, along the segment towards the
 *least-motion corner* of the bounds (every gain at its lower bound, every break frequency
 at its upper bound, dampings, variances and w_f unchanged), where the platform moves least;
@@ -43,12 +50,18 @@ import numpy as np
 from ..config import SimConfig, config_to_dict, config_to_toml
 
 __all__ = ["TuneSpec", "Limit", "load_tune", "resolve_tune", "apply_params", "param_value", "evaluate_point",
-           "run_tune", "descend", "limits_at", "TUNE_OUTPUTS", "TuneError", "TUNE_KEYS", "PARAM_PATTERN"]
+           "run_tune", "descend", "descend_lagrangian", "limits_at", "CONSTRAINTS", "TUNE_OUTPUTS", "TuneError", "TUNE_KEYS", "PARAM_PATTERN"]
 
 TUNE_KEYS = ("name", "description", "task", "base", "metric", "parameters", "seeds", "limits", "optimiser", "pareto",
              "duration")
 _SEED_KEYS = ("optimise", "check")
-_OPT_KEYS = ("method", "learning_rate", "iterations", "backtracks", "tolerance")
+_OPT_KEYS = ("method", "learning_rate", "iterations", "backtracks", "tolerance", "constraints", "penalty",
+             "temperature")
+#: how the limits are held: bisection by simulation (the default), or an augmented Lagrangian
+#: on the limits' gradients from the gradient pass (docs/tune.md, "The method")
+CONSTRAINTS = ("backtrack", "lagrangian")
+#: [R] the augmented Lagrangian's penalty mu on the normalised limits c = value / limit - 1
+DEFAULT_PENALTY = 10.0
 _PARETO_KEYS = ("limit", "values", "iterations")
 METHODS = ("adam", "lbfgs")
 #: the files a tuning run writes (``--force`` replaces them)
@@ -102,6 +115,9 @@ class TuneSpec:
     tolerance: float
     pareto: dict | None  # {"limit": Limit name, "values": [...], "iterations": int}
     raw: dict
+    constraints: str = "backtrack"  # CONSTRAINTS
+    penalty: float = DEFAULT_PENALTY  # lagrangian: mu
+    temperature: float = 0.02  # lagrangian: the smooth max's [R] temperature (gradient.SMOOTH_TEMPERATURE)
 
     @property
     def names(self) -> tuple:
@@ -323,6 +339,17 @@ def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
     its = _int(opt.get("iterations", 10), "optimiser.iterations", 1)
     bt = _int(opt.get("backtracks", 4), "optimiser.backtracks", 0)
     tol = _num(opt.get("tolerance", 1e-4), "optimiser.tolerance")
+    cons = opt.get("constraints", "backtrack")
+    if cons not in CONSTRAINTS:
+        raise TuneError(f"optimiser.constraints: expected one of {list(CONSTRAINTS)}, got {cons!r}")
+    mu = _num(opt.get("penalty", DEFAULT_PENALTY), "optimiser.penalty")
+    if not mu > 0:
+        raise TuneError(f"optimiser.penalty: must be > 0, got {mu!r}")
+    temp = _num(opt.get("temperature", 0.02), "optimiser.temperature")
+    if not 0 < temp <= 1:
+        raise TuneError(f"optimiser.temperature: must lie in (0, 1] (relative to each limit), got {temp!r}")
+    if cons == "backtrack" and ("penalty" in opt or "temperature" in opt):
+        raise TuneError("optimiser.penalty, optimiser.temperature: only with constraints = \"lagrangian\"")
     pareto = raw.get("pareto")
     if pareto is not None:
         _check_keys(pareto, _PARETO_KEYS, "pareto")
@@ -340,7 +367,7 @@ def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
         pareto = {"limit": ln, "values": sorted(vals),
                   "iterations": _int(pareto.get("iterations", its), "pareto.iterations", 1)}
     return TuneSpec(name, str(desc), base, metric, bounds, start, seeds, check, limits, method, lr, its, bt, tol,
-                    pareto, raw)
+                    pareto, raw, cons, mu, temp)
 
 
 # -- evaluation by simulation -----------------------------------------------------------------
@@ -421,6 +448,159 @@ def _gradient(spec: TuneSpec, params: dict, seeds) -> tuple:
     if not math.isfinite(float(res.value)):
         raise TuneError(f"{spec.metric}: non-finite value at {params} on seeds {int(seeds[0])}..{int(seeds[-1])}")
     return float(res.value), g
+
+
+def _gradient_limits(spec: TuneSpec, params: dict, seeds, limits) -> tuple:
+    """(metric, {param: d metric / d param}, {limit name: (value, smooth value, {param: d
+    smooth / d param})}) from ONE forward pass of the differentiable kernel with the platform
+    on (:class:`jaxfid.studies.gradient.GradientProblem` ``platform=True``): a ``{max}``
+    limit's value is the worst seed's max |.|, its smooth value the log-sum-exp over the
+    seeds (temperature ``spec.temperature`` x the limit, an upper bound of the max); an
+    ``{rms}`` limit's are both the RMS (smooth)."""
+    from .gradient import GradientProblem
+
+    key = (spec.name, spec.base, spec.metric, tuple(int(x) for x in seeds), "platform", spec.temperature)
+    if key not in _PROBLEMS:
+        _PROBLEMS.clear()
+        _PROBLEMS[key] = GradientProblem(spec.base, np.asarray(seeds), metric=spec.metric, platform=True,
+                                         temperature=spec.temperature)
+    scale = {lm.name: lm.value for lm in limits if lm.stat == "max"}
+    try:
+        res = _PROBLEMS[key].forward(list(spec.names), dict(params), platform_scale=scale)
+    except ValueError as exc:
+        raise TuneError(f"parameters: {exc}") from None
+    g = {k: float(res.grad[k]) for k in spec.names}
+    bad = [k for k, v in g.items() if not math.isfinite(v)]
+    if bad or not math.isfinite(float(res.value)):
+        raise TuneError(f"parameters.{(bad or ['?'])[0]}: non-finite gradient or value of {spec.metric} at {params} on "
+                        f"seeds {int(seeds[0])}..{int(seeds[-1])}")
+    pl, out = res.platform, {}
+    for lm in limits:
+        if pl[lm.stat].get(lm.name) is None:
+            raise TuneError(f"{lm.key}: the {lm.name} excursion at {params} is not available (no washout of that "
+                            f"order, docs/tasks.md)")
+        sm = "smooth_max" if lm.stat == "max" else "rms"
+        gs = {k: float(v) for k, v in pl[f"grad_{sm}"][lm.name].items()}
+        for k, v in gs.items():
+            if not math.isfinite(v):
+                raise TuneError(f"parameters.{k}: non-finite derivative of {lm.key} at {params} on seeds "
+                                f"{int(seeds[0])}..{int(seeds[-1])}")
+        out[lm.name] = (float(pl[lm.stat][lm.name]), float(pl[sm][lm.name]), gs)
+    return float(res.value), g, out
+
+
+def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: str = "adam",
+                       learning_rate: float = 0.1, iterations: int = 10, penalty: float = DEFAULT_PENALTY,
+                       tolerance: float = 1e-4, progress=None) -> dict:
+    """Projected descent on an augmented Lagrangian of the limits (docs/tune.md).
+
+    ``evaluate(x) -> (f, {name: df/dx}, {limit: (value, smooth value, {name: d smooth/dx})})``
+    (one gradient pass); ``caps`` ``{limit: its value}``.  On the parameters scaled to [0, 1]
+    by ``bounds``, each limit normalised, ``c_k = smooth_k / cap_k - 1 <= 0``.  The
+    Powell-Hestenes-Rockafellar augmented Lagrangian
+    ``L = f + sum_k mu/2 (max(0, lam_k/mu + c_k)^2 - (lam_k/mu)^2)`` has the gradient
+    ``grad f + sum_k max(0, lam_k + mu c_k) grad c_k``; one optimiser step on it per
+    iteration (``optax`` adam or the lbfgs direction), clipped to the bounds.  The
+    multipliers are the first-order (least-squares) estimate at each point, as the limits'
+    gradients are known there: ``lam = argmin_{lam >= 0} |grad f + sum_k lam_k grad c_k|``
+    over the nearly active limits (``c_k > -SLIDE_MARGIN``; 0 for the others), by NNLS.
+    Why not the classical update ``lam <- max(0, lam + mu c)``: with adam's normalised,
+    momentum steps and 10-20 iterations it oscillates about the limit with growing
+    multipliers (measured on the analytic problem of ``tests/test_tune.py``); the estimate
+    does not accumulate.  So the step follows the projected gradient along the active
+    limits, and ``mu c`` pulls a violated (or, with ``lam > 0``, a slack) limit back.  No
+    simulation besides the gradient passes.  The point returned is the best iterate
+    feasible on the *exact* values (every ``value <= cap``; the smooth max bounds the max
+    from above, so ``c <= 0`` implies it); when none is, the least infeasible one (the
+    fresh-seed check then bisects it back).  Returns ``descend``'s keys, ``multipliers``
+    and ``feasible_found``.
+    """
+    import jax
+    import optax
+
+    names = list(x0)
+    lo = np.array([bounds[n][0] for n in names])
+    hi = np.array([bounds[n][1] for n in names])
+    scale = hi - lo
+    to_x = lambda z: {n: float(v) for n, v in zip(names, lo + np.clip(z, 0.0, 1.0) * (hi - lo))}
+    z = (np.array([x0[n] for n in names]) - lo) / scale
+    say = progress or (lambda s: None)
+    if method == "adam":
+        opt = optax.adam(learning_rate)
+    elif method == "lbfgs":
+        opt = optax.chain(optax.scale_by_lbfgs(), optax.scale(-learning_rate))
+    else:
+        raise TuneError(f"optimiser.method: expected one of {list(METHODS)}, got {method!r}")
+    from scipy.optimize import nnls
+
+    state = opt.init(np.asarray(z))
+    update = jax.jit(opt.update)
+    keys = list(caps)
+    lam = {k: 0.0 for k in keys}
+    iterates, best, least = [], None, None
+
+    def estimate(gz, c, dc):
+        """The least-squares multipliers (>= 0) of the nearly active limits."""
+        out = {k: 0.0 for k in keys}
+        near = [k for k in keys if c[k] > -SLIDE_MARGIN and np.any(dc[k] != 0)]
+        if near:
+            sol = nnls(np.stack([dc[k] for k in near], axis=1), -gz)[0]
+            out.update({k: float(v) for k, v in zip(near, sol)})
+        return out
+
+    def point(z):
+        f, g, L = evaluate(to_x(z))
+        c = {k: L[k][1] / caps[k] - 1.0 for k in caps}
+        dc = {k: np.array([L[k][2][n] for n in names]) * scale / caps[k] for k in caps}
+        viol = max([L[k][0] / caps[k] - 1.0 for k in caps] or [0.0])
+        return f, g, L, c, dc, viol
+
+    f, g, L, c, dc, viol = point(z)
+    for it in range(iterations + 1):
+        feas = viol <= 0.0
+        rec = {"iteration": it, "x": to_x(z), "value": f, "gradient": dict(g),
+               "limits": {k: L[k][0] for k in caps}, "limits_smooth": {k: L[k][1] for k in caps},
+               "constraints": dict(c), "feasible": bool(feas)}
+        if feas and (best is None or f < best[1]):
+            best = (z.copy(), f)
+        if least is None or viol < least[2]:
+            least = (z.copy(), f, viol)
+        if it == iterations:  # the last point: evaluated, not stepped from
+            lam = estimate(np.array([g[n] for n in names]) * scale, c, dc)
+            rec.update(final=True, multipliers=dict(lam))
+            iterates.append(rec)
+            break
+        gz = np.array([g[n] for n in names]) * scale
+        lam = estimate(gz, c, dc)
+        w = {k: max(0.0, lam[k] + penalty * c[k]) for k in keys}
+        gL = gz + sum((w[k] * dc[k] for k in keys), np.zeros_like(z))
+        upd, state = update(gL, state, np.asarray(z))
+        zn = np.clip(z + np.asarray(upd), 0.0, 1.0)
+        moved = float(np.max(np.abs(zn - z)))
+        rec.update(multipliers=dict(lam), penalty_weights=dict(w),
+                   lagrangian_gradient={n: float(v / s) for n, v, s in zip(names, gL, scale)})
+        z = zn
+        f, g, L, c, dc, viol = point(z)
+        rec.update(next_x=to_x(z), next_value=f)
+        iterates.append(rec)
+        say(f"  iteration {it}: metric {rec['value']:.4f} -> {f:.4f}, "
+            + ", ".join(f"{k} {L[k][0]:.4g}/{caps[k]:g} (lambda {lam[k]:.3g})" for k in caps) + "; "
+            + ", ".join(f"{n} {v:.4g}" for n, v in to_x(z).items()))
+        if moved < tolerance:
+            f_last = f
+            iterates.append({"iteration": it + 1, "x": to_x(z), "value": f_last, "gradient": dict(g),
+                             "limits": {k: L[k][0] for k in caps}, "limits_smooth": {k: L[k][1] for k in caps},
+                             "constraints": dict(c), "multipliers": estimate(np.array([g[n] for n in names]) * scale, c, dc),
+                             "feasible": bool(viol <= 0), "final": True})
+            if viol <= 0 and (best is None or f < best[1]):
+                best = (z.copy(), f)
+            break
+    chosen = best if best is not None else least[:2]
+    if best is None:
+        say(f"  no iterate met every limit on the optimisation seeds: the least infeasible is kept (violation "
+            f"{least[2]:.3g})")
+    return {"x": to_x(chosen[0]), "value": chosen[1], "last": {"x": to_x(z), "value": f}, "iterates": iterates,
+            "start": dict(x0), "restored": None, "multipliers": dict(lam), "feasible_found": best is not None}
 
 
 # -- the descent ---------------------------------------------------------------------------------
@@ -573,22 +753,44 @@ def _shorthand(cfg: SimConfig) -> dict:
 
 
 def _tune_once(spec: TuneSpec, limits, iterations: int, progress) -> dict:
+    """One descent (``spec.constraints``), with its cost: gradient passes, simulations of the
+    limits, wall time (the first gradient pass of a run includes its compile)."""
+    import time
+
+    t0 = time.perf_counter()
+    cost = {"gradient_passes": 0, "limit_simulations": 0}
+    caps = {lm.name: lm.value for lm in limits}
+    if spec.constraints == "lagrangian":
+        def ev(x):
+            cost["gradient_passes"] += 1
+            return _gradient_limits(spec, x, spec.seeds, limits)
+
+        res = descend_lagrangian(ev, spec.start, spec.bounds, caps, method=spec.method,
+                                 learning_rate=spec.learning_rate, iterations=iterations, penalty=spec.penalty,
+                                 tolerance=spec.tolerance, progress=progress)
+        res["cost"] = dict(cost, wall_s=time.perf_counter() - t0)
+        return res
     cache = {}
 
     def feasible(x):
         key = tuple(sorted(x.items()))
         if key not in cache:
+            cost["limit_simulations"] += 1
             cache[key] = limits_at(spec, x, spec.seeds, limits)
         return cache[key]
 
-    vg = lambda x: _gradient(spec, x, spec.seeds)
+    def vg(x):
+        cost["gradient_passes"] += 1
+        return _gradient(spec, x, spec.seeds)
+
     res = descend(vg, feasible, spec.start, spec.bounds, method=spec.method, learning_rate=spec.learning_rate,
                   iterations=iterations, backtracks=spec.backtracks, tolerance=spec.tolerance, corner=_corner(spec),
-                  caps={lm.name: lm.value for lm in limits}, progress=progress)
+                  caps=caps, progress=progress)
     for it in res["iterates"]:  # every iterate's limits on the optimisation seeds
         k = tuple(sorted(it["x"].items()))
         if k in cache:
             it["limits"] = dict(cache[k][1])
+    res["cost"] = dict(cost, wall_s=time.perf_counter() - t0)
     return res
 
 
@@ -646,7 +848,7 @@ def run_tune(spec, out_dir, *, progress=None) -> dict:
     say = progress or (lambda s: None)
     say(f"tune {spec.name!r}: {spec.metric} over {list(spec.names)} on {spec.seeds.size} seeds, limits "
         + (", ".join(f"{lm.name} {lm.stat} <= {lm.value:g} {lm.unit}" for lm in spec.limits) or "none")
-        + f"; {spec.method}, {spec.iterations} iterations")
+        + f"; {spec.method}, {spec.iterations} iterations, limits by {spec.constraints}")
     res = _tune_once(spec, spec.limits, spec.iterations, say)
     chk = _check(spec, spec.start, res["x"], spec.limits, say, anchor=(res["restored"] or {}).get("point"))
     tuned = apply_params(spec.base, chk["end"]["params"])
@@ -658,14 +860,22 @@ def run_tune(spec, out_dir, *, progress=None) -> dict:
                        for n, b in spec.bounds.items()},
         "limits": _limits_json(spec.limits),
         "optimiser": {"method": spec.method, "learning_rate": spec.learning_rate, "iterations": spec.iterations,
-                      "backtracks": spec.backtracks, "tolerance": spec.tolerance,
-                      "feasibility": "derivative-free: each projected step bisected back until every limit holds on the "
-                                     "optimisation seeds (docs/tune.md)"},
+                      "backtracks": spec.backtracks, "tolerance": spec.tolerance, "constraints": spec.constraints,
+                      **({"penalty": spec.penalty, "temperature": spec.temperature,
+                          "feasibility": "augmented Lagrangian on the limits' gradients from the gradient pass (a max "
+                                         "limit by its log-sum-exp over the seeds); the best iterate feasible on the "
+                                         "optimisation seeds kept (docs/tune.md)"}
+                         if spec.constraints == "lagrangian" else
+                         {"feasibility": "derivative-free: each projected step bisected back until every limit holds "
+                                         "on the optimisation seeds (docs/tune.md)"})},
         "seeds": {"optimise": [int(spec.seeds[0]), int(spec.seeds[-1])],
                   "check": [int(spec.check_seeds[0]), int(spec.check_seeds[-1])]},
         "start_restored": res["restored"],
         "iterates": res["iterates"],
-        "optimised": {"params": res["x"], "metric_on_optimisation_seeds": res["value"]},
+        "optimised": {"params": res["x"], "metric_on_optimisation_seeds": res["value"],
+                      **({"multipliers": res["multipliers"], "feasible_iterate_found": res["feasible_found"]}
+                         if "multipliers" in res else {})},
+        "cost": res["cost"],
         "fresh_seeds": {"start": _point_json(e0), "end": _point_json(e1), "backtracked": chk["backtracked"],
                         "improvement": e0["metric"] - e1["metric"],
                         "improvement_over_three_noise_floors": None if floor is None else
@@ -724,7 +934,7 @@ def _pareto(spec: TuneSpec, say) -> list:
         say(f"pareto: {ln} <= {v:g}")
         r = _tune_once(spec, lims, spec.pareto["iterations"], say)
         c = _check(spec, spec.start, r["x"], lims, say, anchor=(r["restored"] or {}).get("point"))
-        out.append({"limit": v, "params": c["end"]["params"], "metric": c["end"]["metric"],
+        out.append({"limit": v, "params": c["end"]["params"], "metric": c["end"]["metric"], "cost": r["cost"],
                     "noise_floor": c["end"]["noise_floor"], "limits": c["end"]["limits"],
                     "feasible": c["end"]["feasible"], "filters": _shorthand(apply_params(spec.base, c["end"]["params"]))})
     return out
