@@ -61,6 +61,7 @@ def test_resolve_and_round_trip():
     ("optimiser", {"method": "sgd"}, r"optimiser\.method: expected one of \['adam', 'lbfgs'\]"),
     ("pareto", {"limit": "lateral.displacement", "values": [1.0, 2.0]}, r"pareto\.limit: expected one of the limits"),
     ("colour", "red", r"tune: unknown key\(s\) \['colour'\]"),
+    ("base", {"base": "2", "ts": 0.03}, r"base: differs from its nominal \(flight\) configuration in \['ts'\]"),
 ])
 def test_bad_input(path, value, match):
     with pytest.raises(TuneError, match=match):

@@ -301,6 +301,16 @@ def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
         base = replace(base, task=str(raw["task"]))
     if "duration" in raw:
         base = replace(base, duration=_num(raw["duration"], "duration"))
+    from ..discrete import same_layout_fields
+    from .study import _nominal_for
+
+    if same_layout_fields(base) != same_layout_fields(_nominal_for(base)):
+        nom = _nominal_for(base)
+        diff = [f for f in ("ts", "cues", "clip", "bound", "dt", "duration") if getattr(base, f) != getattr(nom, f)]
+        raise TuneError(f"base: differs from its nominal (flight) configuration in {diff or 'the model switches'} "
+                        f"({', '.join(f'{f} {getattr(base, f)!r} vs {getattr(nom, f)!r}' for f in diff)}); the "
+                        f"fresh-seed check simulates them together (jaxfid.discrete.same_layout_fields), so they "
+                        f"must share these fields")
     metric = raw.get("metric", "metric")
     if metric not in METRICS:
         raise TuneError(f"metric: expected one of {list(METRICS)}, got {metric!r}")
