@@ -157,14 +157,14 @@ def test_lagrangian_descent_reaches_the_constrained_minimum():
     for method, lr, its in (("adam", 0.02, 150), ("lbfgs", 1.0, 15)):
         for x0 in ({"a": 1.0, "b": 4.0}, {"a": 4.0, "b": 4.0}):
             r = descend_lagrangian(ev, x0, bounds, {"a": 2.0}, method=method, learning_rate=lr, iterations=its,
-                                   penalty=10.0, tolerance=1e-12)
+                                   tolerance=1e-12)
             assert r["feasible_found"] and r["x"]["a"] <= 2.0
-            assert abs(r["x"]["a"] - 2.0) < 0.03 and abs(r["x"]["b"] - 1.0) < 0.03, (method, x0, r["x"])
-            assert r["multipliers"]["a"] == pytest.approx(4.0, rel=0.1), (method, x0, r["multipliers"])
+            assert abs(r["x"]["a"] - 2.0) < 1e-3 and abs(r["x"]["b"] - 1.0) < 1e-3, (method, x0, r["x"])
+            assert r["multipliers"]["a"] == pytest.approx(4.0, rel=1e-3), (method, x0, r["multipliers"])
             assert all("multipliers" in it for it in r["iterates"])
     with pytest.raises(TuneError, match=r"optimiser\.constraints: expected one of \['backtrack', 'lagrangian'\]"):
         resolve_tune(_with("optimiser", {"constraints": "penalty"}))
-    with pytest.raises(TuneError, match=r"optimiser\.penalty: must be > 0"):
-        resolve_tune(_with("optimiser", {"constraints": "lagrangian", "penalty": 0.0}))
-    with pytest.raises(TuneError, match=r"optimiser\.penalty, optimiser\.temperature: only with"):
-        resolve_tune(_with("optimiser", {"penalty": 5.0}))
+    with pytest.raises(TuneError, match=r"optimiser\.temperature: must lie in \(0, 1\]"):
+        resolve_tune(_with("optimiser", {"constraints": "lagrangian", "temperature": 0.0}))
+    with pytest.raises(TuneError, match=r"optimiser\.temperature: only with"):
+        resolve_tune(_with("optimiser", {"temperature": 0.05}))

@@ -55,13 +55,10 @@ __all__ = ["TuneSpec", "Limit", "load_tune", "resolve_tune", "apply_params", "pa
 TUNE_KEYS = ("name", "description", "task", "base", "metric", "parameters", "seeds", "limits", "optimiser", "pareto",
              "duration")
 _SEED_KEYS = ("optimise", "check")
-_OPT_KEYS = ("method", "learning_rate", "iterations", "backtracks", "tolerance", "constraints", "penalty",
-             "temperature")
+_OPT_KEYS = ("method", "learning_rate", "iterations", "backtracks", "tolerance", "constraints", "temperature")
 #: how the limits are held: bisection by simulation (the default), or an augmented Lagrangian
 #: on the limits' gradients from the gradient pass (docs/tune.md, "The method")
 CONSTRAINTS = ("backtrack", "lagrangian")
-#: [R] the augmented Lagrangian's penalty mu on the normalised limits c = value / limit - 1
-DEFAULT_PENALTY = 10.0
 _PARETO_KEYS = ("limit", "values", "iterations")
 METHODS = ("adam", "lbfgs")
 #: the files a tuning run writes (``--force`` replaces them)
@@ -116,7 +113,6 @@ class TuneSpec:
     pareto: dict | None  # {"limit": Limit name, "values": [...], "iterations": int}
     raw: dict
     constraints: str = "backtrack"  # CONSTRAINTS
-    penalty: float = DEFAULT_PENALTY  # lagrangian: mu
     temperature: float = 0.02  # lagrangian: the smooth max's [R] temperature (gradient.SMOOTH_TEMPERATURE)
 
     @property
@@ -352,14 +348,13 @@ def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
     cons = opt.get("constraints", "backtrack")
     if cons not in CONSTRAINTS:
         raise TuneError(f"optimiser.constraints: expected one of {list(CONSTRAINTS)}, got {cons!r}")
-    mu = _num(opt.get("penalty", DEFAULT_PENALTY), "optimiser.penalty")
-    if not mu > 0:
-        raise TuneError(f"optimiser.penalty: must be > 0, got {mu!r}")
     temp = _num(opt.get("temperature", 0.02), "optimiser.temperature")
     if not 0 < temp <= 1:
         raise TuneError(f"optimiser.temperature: must lie in (0, 1] (relative to each limit), got {temp!r}")
-    if cons == "backtrack" and ("penalty" in opt or "temperature" in opt):
-        raise TuneError("optimiser.penalty, optimiser.temperature: only with constraints = \"lagrangian\"")
+    if cons == "backtrack" and "temperature" in opt:
+        raise TuneError("optimiser.temperature: only with constraints = \"lagrangian\"")
+    if cons == "lagrangian" and "backtracks" in opt:
+        raise TuneError("optimiser.backtracks: only with constraints = \"backtrack\"")
     pareto = raw.get("pareto")
     if pareto is not None:
         _check_keys(pareto, _PARETO_KEYS, "pareto")
@@ -377,7 +372,7 @@ def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
         pareto = {"limit": ln, "values": sorted(vals),
                   "iterations": _int(pareto.get("iterations", its), "pareto.iterations", 1)}
     return TuneSpec(name, str(desc), base, metric, bounds, start, seeds, check, limits, method, lr, its, bt, tol,
-                    pareto, raw, cons, mu, temp)
+                    pareto, raw, cons, temp)
 
 
 # -- evaluation by simulation -----------------------------------------------------------------
@@ -500,30 +495,34 @@ def _gradient_limits(spec: TuneSpec, params: dict, seeds, limits) -> tuple:
 
 
 def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: str = "adam",
-                       learning_rate: float = 0.1, iterations: int = 10, penalty: float = DEFAULT_PENALTY,
-                       tolerance: float = 1e-4, progress=None) -> dict:
+                       learning_rate: float = 0.1, iterations: int = 10, tolerance: float = 1e-4,
+                       progress=None) -> dict:
     """Projected descent on an augmented Lagrangian of the limits (docs/tune.md).
 
     ``evaluate(x) -> (f, {name: df/dx}, {limit: (value, smooth value, {name: d smooth/dx})})``
     (one gradient pass); ``caps`` ``{limit: its value}``.  On the parameters scaled to [0, 1]
-    by ``bounds``, each limit normalised, ``c_k = smooth_k / cap_k - 1 <= 0``.  The
-    Powell-Hestenes-Rockafellar augmented Lagrangian
-    ``L = f + sum_k mu/2 (max(0, lam_k/mu + c_k)^2 - (lam_k/mu)^2)`` has the gradient
-    ``grad f + sum_k max(0, lam_k + mu c_k) grad c_k``; one optimiser step on it per
-    iteration (``optax`` adam or the lbfgs direction), clipped to the bounds.  The
-    multipliers are the first-order (least-squares) estimate at each point, as the limits'
-    gradients are known there: ``lam = argmin_{lam >= 0} |grad f + sum_k lam_k grad c_k|``
-    over the nearly active limits (``c_k > -SLIDE_MARGIN``; 0 for the others), by NNLS.
-    Why not the classical update ``lam <- max(0, lam + mu c)``: with adam's normalised,
-    momentum steps and 10-20 iterations it oscillates about the limit with growing
-    multipliers (measured on the analytic problem of ``tests/test_tune.py``); the estimate
-    does not accumulate.  So the step follows the projected gradient along the active
-    limits, and ``mu c`` pulls a violated (or, with ``lam > 0``, a slack) limit back.  No
-    simulation besides the gradient passes.  The point returned is the best iterate
-    feasible on the *exact* values (every ``value <= cap``; the smooth max bounds the max
-    from above, so ``c <= 0`` implies it); when none is, the least infeasible one (the
-    fresh-seed check then bisects it back).  Returns ``descend``'s keys, ``multipliers``
-    and ``feasible_found``.
+    by ``bounds``, each limit normalised, ``c_k = smooth_k / cap_k - 1 <= 0``.  The step
+    splits the augmented Lagrangian ``f + sum_k lam_k c_k + mu/2 sum_k max(0, c_k)^2``:
+
+    * its Lagrangian part by the optimiser (``optax`` adam or the lbfgs direction) on
+      ``grad f + sum_k lam_k grad c_k``, the multipliers the first-order (least-squares)
+      estimate at the point, ``lam = argmin_{lam >= 0} |grad f + sum_k lam_k grad c_k|``
+      over the nearly active limits (``c_k > -SLIDE_MARGIN``; 0 for the others), by NNLS:
+      the metric's gradient projected along the active limits;
+    * its augmentation, in the limit mu -> infinity, by Gauss-Newton on the linearised
+      limits: the optimiser's step (clipped to the bounds) projected onto
+      ``c_k + grad c_k . d <= 0`` (cyclic projections), so that each step is feasible to
+      first order and a violated limit is restored in one step.
+
+    Why the split and not the classical ``lam <- max(0, lam + mu c)`` with the penalty's
+    gradient through the optimiser: with adam's normalised momentum steps the penalty's
+    large gradient swamps adam's moment estimates (measured: on the OH-6A study it drove the
+    gain to its lower bound for 8 iterations after one violation; on the analytic problem of
+    ``tests/test_tune.py`` it oscillated with growing multipliers).  No simulation besides
+    the gradient passes.  The point returned is the best iterate feasible on the *exact*
+    values (every ``value <= cap``; the smooth max bounds the max from above, so ``c <= 0``
+    implies it); when none is, the least infeasible one (the fresh-seed check then bisects
+    it back).  Returns ``descend``'s keys, ``multipliers`` and ``feasible_found``.
     """
     import jax
     import optax
@@ -582,12 +581,22 @@ def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: 
             break
         gz = np.array([g[n] for n in names]) * scale
         lam = estimate(gz, c, dc)
-        w = {k: max(0.0, lam[k] + penalty * c[k]) for k in keys}
-        gL = gz + sum((w[k] * dc[k] for k in keys), np.zeros_like(z))
+        gL = gz + sum((lam[k] * dc[k] for k in keys), np.zeros_like(z))  # the Lagrangian's gradient
         upd, state = update(gL, state, np.asarray(z))
-        zn = np.clip(z + np.asarray(upd), 0.0, 1.0)
+        d = np.clip(z + np.asarray(upd), 0.0, 1.0) - z
+        # the augmentation mu/2 sum_k max(0, c_k + grad c_k . d)^2, minimised over the step by
+        # Gauss-Newton: d projected onto the linearised limits (cyclic projections)
+        restored = {k: 0.0 for k in keys}
+        for _ in range(max(1, 2 * len(keys))):
+            for k in keys:
+                nk = float(dc[k] @ dc[k])
+                pred = c[k] + float(dc[k] @ d)
+                if pred > 0 and nk > 0:
+                    d = np.clip(z + d - pred / nk * dc[k], 0.0, 1.0) - z
+                    restored[k] += pred
+        zn = z + d
         moved = float(np.max(np.abs(zn - z)))
-        rec.update(multipliers=dict(lam), penalty_weights=dict(w),
+        rec.update(multipliers=dict(lam), restoration=restored,
                    lagrangian_gradient={n: float(v / s) for n, v, s in zip(names, gL, scale)})
         z = zn
         f, g, L, c, dc, viol = point(z)
@@ -776,7 +785,7 @@ def _tune_once(spec: TuneSpec, limits, iterations: int, progress) -> dict:
             return _gradient_limits(spec, x, spec.seeds, limits)
 
         res = descend_lagrangian(ev, spec.start, spec.bounds, caps, method=spec.method,
-                                 learning_rate=spec.learning_rate, iterations=iterations, penalty=spec.penalty,
+                                 learning_rate=spec.learning_rate, iterations=iterations,
                                  tolerance=spec.tolerance, progress=progress)
         res["cost"] = dict(cost, wall_s=time.perf_counter() - t0)
         return res
@@ -871,7 +880,7 @@ def run_tune(spec, out_dir, *, progress=None) -> dict:
         "limits": _limits_json(spec.limits),
         "optimiser": {"method": spec.method, "learning_rate": spec.learning_rate, "iterations": spec.iterations,
                       "backtracks": spec.backtracks, "tolerance": spec.tolerance, "constraints": spec.constraints,
-                      **({"penalty": spec.penalty, "temperature": spec.temperature,
+                      **({"temperature": spec.temperature,
                           "feasibility": "augmented Lagrangian on the limits' gradients from the gradient pass (a max "
                                          "limit by its log-sum-exp over the seeds); the best iterate feasible on the "
                                          "optimisation seeds kept (docs/tune.md)"}
