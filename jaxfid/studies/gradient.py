@@ -375,8 +375,9 @@ class GradientProblem:
         x = self._theta(names, theta)
         full = dict(self.ps.values)
         full.update({k: float(x[i]) for i, k in enumerate(names)})
+        scale = self._check_scale(platform_scale)  # bad input refused before any work
         sys = self._sysf({k: np.float64(v) for k, v in full.items()})  # one structure: one compile
-        return self._value_of(self._static, sys, names, x, t0, self._check_scale(platform_scale))
+        return self._value_of(self._static, sys, names, x, t0, scale)
 
     def _value_of(self, static, sys, names, x, t0, scale=None):
         n = self._n
