@@ -16,8 +16,9 @@ References, each independent of the code under test:
   softmax mean of the seeds' derivatives, on synthetic arrays (closed form).
 
 One short configuration (Table 3 configuration 2, 12 s after the lead-in, 4 seeds): one
-compile each of the value and the forward programs with the platform on (about 20 and 50 s
-on the 2-core VM: the module's first tests carry them).
+compile each of the value and the forward programs with the platform on (12-26 s each at load
+2-3, 50-60 s at load 10, on the 2-core VM: the module's first tests carry them, as in
+tests/test_gradient.py).
 """
 
 import warnings
