@@ -106,6 +106,40 @@ def _set_rows(a, rows, v):
     return a.at[np.array(rows)].set(v)
 
 
+@jax.custom_jvp
+def _write_lines(hist, lines, start):
+    """``hist`` with ``lines`` (nd, Lb, B) written at step ``start`` of the history buffer,
+    differentiated as an *addition* into the slot (used only with ``KernelStatic.remat``,
+    the gradient's program; the value is the plain ``dynamic_update_slice``).
+
+    Why: the transpose of ``dynamic_update_slice`` reads the lines' cotangent from the
+    buffer's slot and then zeroes the slot in the same buffer; XLA does not order the read
+    (fused into the next product's operand) before the in-place zeroing and copies the
+    whole buffer, (nd, L + K, B), per step block: most of the reverse mode's time (brief
+    H9: 4 copies of 3.3 MB per hold period at 64 seeds).  The transpose of an addition
+    (a scatter-add) leaves the buffer's cotangent as it is and reads the lines' from it:
+    no write, no copy.  The tangent of a write equals that of an addition wherever the
+    slot's tangent is zero before the write: each slot is written once per DFT block, and
+    the rollout cuts the tangent of the part of the buffer a block overwrites at the
+    block's start (``stop_gradient``; what it held is read only with zero coefficients,
+    the stale part of a window, ``_Mats``), so the derivatives are those of the plain
+    update."""
+    return jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), start, jnp.int32(0)))
+
+
+_SLOT = jax.lax.ScatterDimensionNumbers(update_window_dims=(0, 1, 2), inserted_window_dims=(),
+                                        scatter_dims_to_operand_dims=(1,))
+
+
+@_write_lines.defjvp
+def _write_lines_jvp(primals, tangents):
+    hist, lines, start = primals
+    t_hist, t_lines, _ = tangents
+    t = jax.lax.scatter_add(t_hist, jnp.reshape(start, (1,)), t_lines, _SLOT, indices_are_sorted=True,
+                            unique_indices=True, mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    return _write_lines(hist, lines, start), t
+
+
 class Reductions(NamedTuple):
     """Per seed (leading axes: [config,] seed)."""
 
@@ -842,7 +876,10 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
             z = WT @ jnp.concatenate([x, win.reshape(len(sl) * Lb, B)], axis=0) + (e_p[b] + c_hr)
             x = z[:n]
             lines = z[n:a_out].reshape(nd, Lb, B)
-            hist = jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
+            if st.remat:  # the gradient's program: a transpose without a copy of the buffer (_write_lines)
+                hist = _write_lines(hist, lines, (pos + b * Lb).astype(jnp.int32))
+            else:
+                hist = jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
             o = z[a_out:].reshape(Lb, nk, B)
             if na:  # the aliased signals: their lines' inputs of the same steps
                 al = jnp.concatenate([lines[c_:c_ + 1] for c_ in al_lines], axis=0)  # (na, Lb, B)
@@ -874,12 +911,15 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         cb, sb = jnp.cos(om * tb_b)[:, None, None], jnp.sin(om * tb_b)[:, None, None]  # (nf, 1, 1)
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), j, clip)  # (Gp, n_hold, B)
         k0 = c.k
-        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb, ec_b))
+        c4 = tuple(c[:4])
+        if st.remat:  # the steps L.. of the buffer are overwritten by this block (_write_lines): no cotangent to the last
+            c4 = (c.x, jnp.concatenate([c.hist[:, :L], jax.lax.stop_gradient(c.hist[:, L:])], axis=1)) + c4[2:]
+        cp, (S, st_, rec) = jax.lax.scan(period_body, c4, pxs[:4] + (pos_p, zb, ec_b))
         c = _Carry(*cp, c.k + K, c.red, c.wz)
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
         # the divergence test of each period, as if at its end: the first failing one kills the seed
-        sse_p, emax_p, sig_p, xabs_p = st[:, :nt], st[:, nt:2 * nt], st[:, 2 * nt], st[:, 2 * nt + 1]  # (Gp, nt, B), .., (Gp, B)
+        sse_p, emax_p, sig_p, xabs_p = st_[:, :nt], st_[:, nt:2 * nt], st_[:, 2 * nt], st_[:, 2 * nt + 1]  # (Gp, nt, B), .., (Gp, B)
         bad = (~jnp.isfinite(xabs_p) | ~jnp.isfinite(sig_p) | (xabs_p > bound)) & real  # (Gp, B)
         before = jnp.cumsum(bad, axis=0) - bad == 0  # no failure in an earlier period
         ok = red.alive[None, :] & before & ~bad  # alive at this period's end
@@ -913,7 +953,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         red_p = {}
         if npl:  # as the tracking errors: over real periods, zero for a diverged seed
             o2 = 2 * nt + 2
-            psq, pmx = st[:, o2:o2 + npl], st[:, o2 + npl:o2 + 2 * npl]  # (Gp, n_platform, B)
+            psq, pmx = st_[:, o2:o2 + npl], st_[:, o2 + npl:o2 + 2 * npl]  # (Gp, n_platform, B)
             red_p = dict(
                 plat_sq=jnp.where(alive, red.plat_sq + jnp.sum(jnp.where(real[..., None], psq, 0.0), axis=0), 0.0),
                 plat_max=jnp.where(alive, jnp.maximum(red.plat_max, jnp.max(jnp.where(real[..., None], pmx, 0.0), axis=0)),
