@@ -647,6 +647,9 @@ class KernelStatic:
     cue_records: bool = False
     welch: WelchSpec | None = None
     platform: bool = False
+    #: with ``platform``: the delay lines whose windows the excursions read (rows of
+    #: ``Mplat`` on the lines' outputs not zero in some configuration; :func:`kernel_static`)
+    platform_lines: tuple | None = None
     remat: bool = False
     #: report each finished DFT block to the host (:func:`block_progress`; issue 14 item 2):
     #: for runs so long that one chunk takes minutes.  It adds a host callback per DFT
@@ -695,6 +698,18 @@ def progress_ticks(static: "KernelStatic", n_cfg: int, n_seeds: int, steps: int)
     if static.tile is None or static.tile >= per_dev:
         return nblk * ndev
     return nblk * ndev * n_cfg * (per_dev // static.tile)
+
+
+def platform_lines(lay: Layout, sys: DiscreteSystem) -> tuple:
+    """The delay lines (indices over [write-first, read-first]) whose delayed values the
+    platform excursions read directly (rows of ``sys.Mplat`` on the lines' outputs not zero
+    in some configuration).  With the lines the step map reads (``lay.step_lines``), these
+    are every line whose window the excursions of a step block read (:func:`_block_map`)."""
+    Mp = np.asarray(sys.Mplat)
+    Mp = Mp.reshape((-1,) + Mp.shape[-2:])  # (configurations, n + m, n_platform)
+    s_wf, s_rf = lay.u_slices()[:2]
+    g = np.concatenate([Mp[:, lay.n + s_wf.start:lay.n + s_wf.stop], Mp[:, lay.n + s_rf.start:lay.n + s_rf.stop]], axis=1)
+    return tuple(int(c) for c in np.nonzero(np.any(g != 0, axis=(0, 2)))[0])
 
 
 def _platform_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -786,6 +801,15 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     rows_in = np.concatenate([np.arange(n), (n + np.array(sl, int)[:, None] * Lb + np.arange(Lb)[None, :]).reshape(-1)])
     WT = mt.W[rows_in].T  # (O, n + n_sl Lb): [x; win of the step-read lines] -> block outputs
     WhT = mt.W[n + nd * Lb:].T  # (O, 2 n_hold): the held cues' part, the same for every block of a period
+    O0 = WT.shape[0]
+    # the platform excursions folded into the block product (brief H9 task B): their rows read x, the held cues
+    # and the windows of the lines in ``st.platform_lines``; where those are all step-read lines, the rows of WpT
+    # on the other lines' windows are zero and the excursions are extra output rows of WT, WhT and the commands'
+    # terms, so one (O + Lb n_platform, D) @ (D, B) product gives them (else their own product on every window)
+    fold = bool(npl) and st.platform_lines is not None and set(st.platform_lines) <= set(sl)
+    if fold:
+        WT = jnp.concatenate([WT, WpT[:, rows_in]], axis=0)
+        WhT = jnp.concatenate([WhT, WphT], axis=0)
     HL = tuple(jnp.concatenate(h[:4], axis=0).T for h in mt.hold)  # level outputs <- [x; g; held; held r]
     steps = jnp.concatenate([sys.n_wf, sys.n_rf]).astype(jnp.int32)
     a_out = n + nd * Lb
@@ -828,7 +852,10 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         e_cue = (ext_b.reshape(Gp, nsub, Lb * ne) @ Wce)[..., None] if cue else None  # (Gp, nsub, Lb 2 n_hold, 1)
         if npl:  # the platform excursions' command terms, after the cue records'
             e_pl = (ext_b.reshape(Gp, nsub, Lb * ne) @ Wpe)[..., None]  # (Gp, nsub, Lb n_platform, 1)
-            e_cue = e_pl if e_cue is None else (e_cue, e_pl)
+            if fold:  # the block product's last rows
+                e_blk = jnp.concatenate([e_blk, e_pl], axis=2)
+            else:
+                e_cue = e_pl if e_cue is None else (e_cue, e_pl)
         return e_blk, e_hold, e_al, e_cue
 
     seg = jnp.arange(N_SEGMENTS)[None, :]
@@ -847,7 +874,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     def period_body(c, xs):
         e_p, eh_p, m, ea_p, pos, r_new, ec_p = xs  # pos: the buffer position of the period's first step
         x, hist, held, r = c  # the period scan carries no summaries nor counters (once per DFT block)
-        if npl:
+        if npl and not fold:
             ec_p, ep_p = ec_p if cue else (None, ec_p)
         win = window(hist, pos, sgroups, Lb)
         if nh:
@@ -860,20 +887,23 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         # the held cues' part of every block of the period, once: (O, 2 n_hold) @ (2 n_hold, B)
         c_hr = WhT @ jnp.concatenate([held, held * r], axis=0)
         c_cue = WchT @ jnp.concatenate([held, held * r], axis=0) if cue else None
-        c_pl = WphT @ jnp.concatenate([held, held * r], axis=0) if npl else None
+        c_pl = WphT @ jnp.concatenate([held, held * r], axis=0) if npl and not fold else None
         parts, cues, pls = [], [], []
         for b in range(nsub):
             if b:
                 win = window(hist, pos + b * Lb, sgroups, Lb)
-            if cue or npl:
+            if cue or (npl and not fold):
                 wall = window(hist, pos + b * Lb, groups, Lb)
             if cue:  # record-only: the cued errors and cue outputs of the block's steps
                 zc = WcT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ec_p[b] + c_cue)
                 cues.append(zc.reshape(Lb, 2 * nh, B))
-            if npl:  # the platform excursions of the block's steps (padded steps 0)
+            if npl and not fold:  # the platform excursions of the block's steps (padded steps 0)
                 zp = WpT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ep_p[b] + c_pl)
                 pls.append(zp.reshape(Lb, npl, B) * m[b])
             z = WT @ jnp.concatenate([x, win.reshape(len(sl) * Lb, B)], axis=0) + (e_p[b] + c_hr)
+            if fold:  # the platform excursions: the product's last rows (padded steps 0)
+                pls.append(z[O0:].reshape(Lb, npl, B) * m[b])
+                z = z[:O0]
             x = z[:n]
             lines = z[n:a_out].reshape(nd, Lb, B)
             if st.remat:  # the gradient's program: a transpose without a copy of the buffer (_write_lines)
@@ -1097,4 +1127,5 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
                         mesh=mesh, cue_records=bool(cue_records), welch=welch, platform=bool(platform),
+                        platform_lines=platform_lines(lay, sys) if platform else None,
                         remat=bool(remat), progress=bool(progress))
