@@ -120,3 +120,36 @@ def test_kind_key_and_unit_default():
     nz = load_task("nieuwenhuizen2008_ks2")  # no units declared
     assert [m.kind for m in nz.motion] == [None]
     assert platform_quantities(nz, motion_filters(nz)) == ()
+
+
+def test_folded_excursions_equal_their_own_product():
+    """The excursions as extra rows of the step block's product (the lines they read, del_m.*,
+    are step-read lines: ``KernelStatic.platform_lines``) equal those of their own product on
+    every line's window, the path kept for a task whose excursions read a line the step map
+    does not (forced here by naming such a line); the other reductions are bit for bit equal."""
+    from dataclasses import replace
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxfid.config import METRIC_OMEGA
+    from jaxfid.discrete import prepare
+    from jaxfid.kernel.rollout import kernel_static, rollout, seed_keys, shared_inputs
+
+    cfg = jaxfid.table3_config("2", duration=4.0)
+    prob = prepare((cfg,))
+    lay = prob.layout
+    sys_ = jax.tree_util.tree_map(jnp.asarray, prob.system)
+    inp = shared_inputs(prob.commands, cfg.dt, lay.period, jnp.float64)
+    keys = seed_keys(np.arange(4), lay.hold_channels)[None]
+    st = kernel_static(lay, prob.system, omega=METRIC_OMEGA, dt=cfg.dt, bound=cfg.bound, clip=cfg.clip, platform=True,
+                       records=True)
+    assert st.platform_lines == (5, 6, 7) and set(st.platform_lines) <= set(lay.step_lines)  # del_m.*
+    off = next(c for c in range(lay.n_wf + lay.n_rf) if c not in lay.step_lines)
+    (ra, oa), (rb, ob) = (rollout(s, sys_, keys, inp) for s in (st, replace(st, platform_lines=st.platform_lines + (off,))))
+    for f in ("plat_sq", "plat_max"):
+        a, b = np.asarray(getattr(ra, f)), np.asarray(getattr(rb, f))
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=0, err_msg=f)
+    np.testing.assert_allclose(np.asarray(oa), np.asarray(ob), rtol=0, atol=1e-12 * float(np.abs(np.asarray(ob)).max()))
+    for f in ("dft", "sse", "maxerr", "peak", "env", "alive", "diverge_step"):
+        assert np.array_equal(np.asarray(getattr(ra, f)), np.asarray(getattr(rb, f))), f
