@@ -11,7 +11,10 @@ mode).  Per mode: the first call (compile and run) and the median of ``--repeats
 calls (run only).  ``value``: one forward evaluation of the metric (the jitted system, the
 kernel, the jnp metric).  ``forward``: the jvps of every parameter, batched (``vmap`` over
 the tangents, the primal once).  ``reverse``: one vjp with the scan checkpointed per DFT
-block.  Ratios: the gradient's run time over the value's.  The last line of output is one
+block.  Ratios: the gradient's run time over the value's, each timed call of a gradient
+mode against a value call just before it in the same process (median of the pairs; the
+ratio against the value process's own run is printed too).  Peak memory of a gradient
+mode is read before its process compiles the value.  The last line of output is one
 JSON object.
 """
 
@@ -67,19 +70,33 @@ def _problem(a):
 
 
 def _time_mode(p, names, mode: str, repeats: int) -> dict:
+    """The mode's first call and ``repeats`` timed calls; for a gradient mode, each timed
+    call beside a timed value call in the same process (interleaved), so that its ratio
+    to one evaluation is taken under the same load (the VM's load moves by 4x within
+    minutes: ratios of runs in different processes move with it)."""
     import numpy as np
 
     call = {"value": lambda: p.value(), "forward": lambda: p.forward(names), "reverse": lambda: p.reverse(names)}[mode]
     t = time.perf_counter()
     r = call()
     first = time.perf_counter() - t
-    ts = []
+    peak = vmhwm_mb()  # before the value's program is compiled in this process
+    if mode != "value":
+        p.value()  # compiled now, not timed
+    ts, tv = [], []
     for _ in range(max(1, repeats)):
+        if mode != "value":
+            t = time.perf_counter()
+            p.value()
+            tv.append(time.perf_counter() - t)
         t = time.perf_counter()
         r = call()
         ts.append(time.perf_counter() - t)
-    return {"mode": mode, "first_s": first, "run_s": float(np.median(ts)), "runs_s": ts, "value": r.value,
-            "grad": r.grad, "peak_rss_mb": vmhwm_mb()}
+    out = {"mode": mode, "first_s": first, "run_s": float(np.median(ts)), "runs_s": ts, "value": r.value,
+           "grad": r.grad, "peak_rss_mb": peak if mode != "value" else vmhwm_mb()}
+    if tv:
+        out.update(value_runs_s=tv, same_process_ratio=float(np.median(np.asarray(ts) / np.asarray(tv))))
+    return out
 
 
 def child(a) -> int:
@@ -126,15 +143,18 @@ def main(argv=None) -> int:
     k = len(f["params"])
     worst = max(abs(f["grad"][n] - r["grad"][n]) / max(abs(f["grad"][n]), 1e-300) for n in f["params"])
     fr, rr = f["run_s"] / v["run_s"], r["run_s"] / v["run_s"]
+    fs, rs = f.get("same_process_ratio", fr), r.get("same_process_ratio", rr)
     print(f"configuration {a.config}, {a.seeds} seeds, {a.duration or 60.0:g} s, {k} parameters, {v['devices']} "
           f"device(s), load average {load0:.2f} -> {os.getloadavg()[0]:.2f}", file=sys.stderr)
     for m in ("value", "forward", "reverse"):
         x = res[m]
         print(f"  {m:8s} first call {x['first_s']:7.2f} s, run {x['run_s']:7.3f} s, peak RSS {x['peak_rss_mb']:6.0f} MB",
               file=sys.stderr)
-    print(f"  one gradient = {fr:.2f} forward evaluations in forward mode ({fr / k:.2f} per parameter), {rr:.2f} in "
-          f"reverse mode; forward vs reverse: largest relative difference {worst:.1e}", file=sys.stderr)
-    line = {"forward_ratio": fr, "reverse_ratio": rr, "forward_ratio_per_param": fr / k, "params": k,
+    print(f"  one gradient = {fs:.2f} forward evaluations in forward mode ({fs / k:.2f} per parameter), {rs:.2f} in "
+          f"reverse mode (each against value runs interleaved with it in its process; against the value process: "
+          f"{fr:.2f}, {rr:.2f}); forward vs reverse: largest relative difference {worst:.1e}", file=sys.stderr)
+    line = {"forward_ratio": fs, "reverse_ratio": rs, "forward_ratio_per_param": fs / k, "params": k,
+            "forward_ratio_value_process": fr, "reverse_ratio_value_process": rr,
             "value_s": v["run_s"], "forward_s": f["run_s"], "reverse_s": r["run_s"],
             "value_first_s": v["first_s"], "forward_first_s": f["first_s"], "reverse_first_s": r["first_s"],
             "peak_rss_mb_value": v["peak_rss_mb"], "peak_rss_mb_forward": f["peak_rss_mb"],
