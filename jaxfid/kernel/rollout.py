@@ -64,7 +64,7 @@ from ..model.visual_cue import clip_variance, noise_key
 
 __all__ = ["Reductions", "SharedInputs", "KernelStatic", "kernel_static", "shared_inputs", "rollout", "N_SEGMENTS",
            "seed_keys", "step_block", "delay_groups", "dft_basis", "WelchSpec", "welch_spec", "welch_window",
-           "block_progress", "progress_ticks"]
+           "block_progress", "progress_ticks", "platform_lines"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 
@@ -942,7 +942,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), j, clip)  # (Gp, n_hold, B)
         k0 = c.k
         c4 = tuple(c[:4])
-        if st.remat:  # the steps L.. of the buffer are overwritten by this block (_write_lines): no cotangent to the last
+        if st.remat:  # the buffer's steps L.. are overwritten by this block: their old tangent cut here (_write_lines)
             c4 = (c.x, jnp.concatenate([c.hist[:, :L], jax.lax.stop_gradient(c.hist[:, L:])], axis=1)) + c4[2:]
         cp, (S, st_, rec) = jax.lax.scan(period_body, c4, pxs[:4] + (pos_p, zb, ec_b))
         c = _Carry(*cp, c.k + K, c.red, c.wz)
