@@ -64,7 +64,7 @@ from ..model.visual_cue import clip_variance, noise_key
 
 __all__ = ["Reductions", "SharedInputs", "KernelStatic", "kernel_static", "shared_inputs", "rollout", "N_SEGMENTS",
            "seed_keys", "step_block", "delay_groups", "dft_basis", "WelchSpec", "welch_spec", "welch_window",
-           "block_progress", "progress_ticks"]
+           "block_progress", "progress_ticks", "platform_lines"]
 
 N_SEGMENTS = 12  #: [R] envelope segments per run (growth test)
 
@@ -104,6 +104,40 @@ def _set_rows(a, rows, v):
     if rows == tuple(range(rows[0], rows[0] + len(rows))):
         return jax.lax.dynamic_update_slice_in_dim(a, v, rows[0], axis=0)
     return a.at[np.array(rows)].set(v)
+
+
+@jax.custom_jvp
+def _write_lines(hist, lines, start):
+    """``hist`` with ``lines`` (nd, Lb, B) written at step ``start`` of the history buffer,
+    differentiated as an *addition* into the slot (used only with ``KernelStatic.remat``,
+    the gradient's program; the value is the plain ``dynamic_update_slice``).
+
+    Why: the transpose of ``dynamic_update_slice`` reads the lines' cotangent from the
+    buffer's slot and then zeroes the slot in the same buffer; XLA does not order the read
+    (fused into the next product's operand) before the in-place zeroing and copies the
+    whole buffer, (nd, L + K, B), per step block: most of the reverse mode's time (brief
+    H9: 4 copies of 3.3 MB per hold period at 64 seeds).  The transpose of an addition
+    (a scatter-add) leaves the buffer's cotangent as it is and reads the lines' from it:
+    no write, no copy.  The tangent of a write equals that of an addition wherever the
+    slot's tangent is zero before the write: each slot is written once per DFT block, and
+    the rollout cuts the tangent of the part of the buffer a block overwrites at the
+    block's start (``stop_gradient``; what it held is read only with zero coefficients,
+    the stale part of a window, ``_Mats``), so the derivatives are those of the plain
+    update."""
+    return jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), start, jnp.int32(0)))
+
+
+_SLOT = jax.lax.ScatterDimensionNumbers(update_window_dims=(0, 1, 2), inserted_window_dims=(),
+                                        scatter_dims_to_operand_dims=(1,))
+
+
+@_write_lines.defjvp
+def _write_lines_jvp(primals, tangents):
+    hist, lines, start = primals
+    t_hist, t_lines, _ = tangents
+    t = jax.lax.scatter_add(t_hist, jnp.reshape(start, (1,)), t_lines, _SLOT, indices_are_sorted=True,
+                            unique_indices=True, mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    return _write_lines(hist, lines, start), t
 
 
 class Reductions(NamedTuple):
@@ -665,6 +699,9 @@ class KernelStatic:
     cue_records: bool = False
     welch: WelchSpec | None = None
     platform: bool = False
+    #: with ``platform``: the delay lines whose windows the excursions read (rows of
+    #: ``Mplat`` on the lines' outputs not zero in some configuration; :func:`kernel_static`)
+    platform_lines: tuple | None = None
     remat: bool = False
     #: report each finished DFT block to the host (:func:`block_progress`; issue 14 item 2):
     #: for runs so long that one chunk takes minutes.  It adds a host callback per DFT
@@ -713,6 +750,18 @@ def progress_ticks(static: "KernelStatic", n_cfg: int, n_seeds: int, steps: int)
     if static.tile is None or static.tile >= per_dev:
         return nblk * ndev
     return nblk * ndev * n_cfg * (per_dev // static.tile)
+
+
+def platform_lines(lay: Layout, sys: DiscreteSystem) -> tuple:
+    """The delay lines (indices over [write-first, read-first]) whose delayed values the
+    platform excursions read directly (rows of ``sys.Mplat`` on the lines' outputs not zero
+    in some configuration).  With the lines the step map reads (``lay.step_lines``), these
+    are every line whose window the excursions of a step block read (:func:`_block_map`)."""
+    Mp = np.asarray(sys.Mplat)
+    Mp = Mp.reshape((-1,) + Mp.shape[-2:])  # (configurations, n + m, n_platform)
+    s_wf, s_rf = lay.u_slices()[:2]
+    g = np.concatenate([Mp[:, lay.n + s_wf.start:lay.n + s_wf.stop], Mp[:, lay.n + s_rf.start:lay.n + s_rf.stop]], axis=1)
+    return tuple(int(c) for c in np.nonzero(np.any(g != 0, axis=(0, 2)))[0])
 
 
 def _platform_map(lay: Layout, sys: DiscreteSystem, Lb: int):
@@ -804,6 +853,15 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     rows_in = np.concatenate([np.arange(n), (n + np.array(sl, int)[:, None] * Lb + np.arange(Lb)[None, :]).reshape(-1)])
     WT = mt.W[rows_in].T  # (O, n + n_sl Lb): [x; win of the step-read lines] -> block outputs
     WhT = mt.W[n + nd * Lb:].T  # (O, 2 n_hold): the held cues' part, the same for every block of a period
+    O0 = WT.shape[0]
+    # the platform excursions folded into the block product (brief H9 task B): their rows read x, the held cues
+    # and the windows of the lines in ``st.platform_lines``; where those are all step-read lines, the rows of WpT
+    # on the other lines' windows are zero and the excursions are extra output rows of WT, WhT and the commands'
+    # terms, so one (O + Lb n_platform, D) @ (D, B) product gives them (else their own product on every window)
+    fold = bool(npl) and st.platform_lines is not None and set(st.platform_lines) <= set(sl)
+    if fold:
+        WT = jnp.concatenate([WT, WpT[:, rows_in]], axis=0)
+        WhT = jnp.concatenate([WhT, WphT], axis=0)
     HL = tuple(jnp.concatenate(h[:4], axis=0).T for h in mt.hold)  # level outputs <- [x; g; held; held r]
     steps = jnp.concatenate([sys.n_wf, sys.n_rf]).astype(jnp.int32)
     a_out = n + nd * Lb
@@ -846,7 +904,10 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         e_cue = (ext_b.reshape(Gp, nsub, Lb * ne) @ Wce)[..., None] if cue else None  # (Gp, nsub, Lb 2 n_hold, 1)
         if npl:  # the platform excursions' command terms, after the cue records'
             e_pl = (ext_b.reshape(Gp, nsub, Lb * ne) @ Wpe)[..., None]  # (Gp, nsub, Lb n_platform, 1)
-            e_cue = e_pl if e_cue is None else (e_cue, e_pl)
+            if fold:  # the block product's last rows
+                e_blk = jnp.concatenate([e_blk, e_pl], axis=2)
+            else:
+                e_cue = e_pl if e_cue is None else (e_cue, e_pl)
         return e_blk, e_hold, e_al, e_cue
 
     seg = jnp.arange(N_SEGMENTS)[None, :]
@@ -865,7 +926,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
     def period_body(c, xs):
         e_p, eh_p, m, ea_p, pos, r_new, ec_p = xs  # pos: the buffer position of the period's first step
         x, hist, held, r = c  # the period scan carries no summaries nor counters (once per DFT block)
-        if npl:
+        if npl and not fold:
             ec_p, ep_p = ec_p if cue else (None, ec_p)
         win = window(hist, pos, sgroups, Lb)
         if nh:
@@ -878,23 +939,29 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         # the held cues' part of every block of the period, once: (O, 2 n_hold) @ (2 n_hold, B)
         c_hr = WhT @ jnp.concatenate([held, held * r], axis=0)
         c_cue = WchT @ jnp.concatenate([held, held * r], axis=0) if cue else None
-        c_pl = WphT @ jnp.concatenate([held, held * r], axis=0) if npl else None
+        c_pl = WphT @ jnp.concatenate([held, held * r], axis=0) if npl and not fold else None
         parts, cues, pls = [], [], []
         for b in range(nsub):
             if b:
                 win = window(hist, pos + b * Lb, sgroups, Lb)
-            if cue or npl:
+            if cue or (npl and not fold):
                 wall = window(hist, pos + b * Lb, groups, Lb)
             if cue:  # record-only: the cued errors and cue outputs of the block's steps
                 zc = WcT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ec_p[b] + c_cue)
                 cues.append(zc.reshape(Lb, 2 * nh, B))
-            if npl:  # the platform excursions of the block's steps (padded steps 0)
+            if npl and not fold:  # the platform excursions of the block's steps (padded steps 0)
                 zp = WpT @ jnp.concatenate([x, wall.reshape(nd * Lb, B)], axis=0) + (ep_p[b] + c_pl)
                 pls.append(zp.reshape(Lb, npl, B) * m[b])
             z = WT @ jnp.concatenate([x, win.reshape(len(sl) * Lb, B)], axis=0) + (e_p[b] + c_hr)
+            if fold:  # the platform excursions: the product's last rows (padded steps 0)
+                pls.append(z[O0:].reshape(Lb, npl, B) * m[b])
+                z = z[:O0]
             x = z[:n]
             lines = z[n:a_out].reshape(nd, Lb, B)
-            hist = jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
+            if st.remat:  # the gradient's program: a transpose without a copy of the buffer (_write_lines)
+                hist = _write_lines(hist, lines, (pos + b * Lb).astype(jnp.int32))
+            else:
+                hist = jax.lax.dynamic_update_slice(hist, lines, (jnp.int32(0), (pos + b * Lb).astype(jnp.int32), jnp.int32(0)))
             o = z[a_out:].reshape(Lb, nk, B)
             if na:  # the aliased signals: their lines' inputs of the same steps
                 al = jnp.concatenate([lines[c_:c_ + 1] for c_ in al_lines], axis=0)  # (na, Lb, B)
@@ -926,12 +993,15 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         cb, sb = jnp.cos(om * tb_b)[:, None, None], jnp.sin(om * tb_b)[:, None, None]  # (nf, 1, 1)
         zb = noise_b if pre else _draw(jnp.swapaxes(noise, 0, 1), j, clip)  # (Gp, n_hold, B)
         k0 = c.k
-        cp, (S, st, rec) = jax.lax.scan(period_body, tuple(c[:4]), pxs[:4] + (pos_p, zb, ec_b))
+        c4 = tuple(c[:4])
+        if st.remat:  # the buffer's steps L.. are overwritten by this block: their old tangent cut here (_write_lines)
+            c4 = (c.x, jnp.concatenate([c.hist[:, :L], jax.lax.stop_gradient(c.hist[:, L:])], axis=1)) + c4[2:]
+        cp, (S, st_, rec) = jax.lax.scan(period_body, c4, pxs[:4] + (pos_p, zb, ec_b))
         c = _Carry(*cp, c.k + K, c.red, c.wz)
         real = (j < P)[:, None]  # (Gp, 1)
         red = c.red
         # the divergence test of each period, as if at its end: the first failing one kills the seed
-        sse_p, emax_p, sig_p, xabs_p = st[:, :nt], st[:, nt:2 * nt], st[:, 2 * nt], st[:, 2 * nt + 1]  # (Gp, nt, B), .., (Gp, B)
+        sse_p, emax_p, sig_p, xabs_p = st_[:, :nt], st_[:, nt:2 * nt], st_[:, 2 * nt], st_[:, 2 * nt + 1]  # (Gp, nt, B), .., (Gp, B)
         bad = (~jnp.isfinite(xabs_p) | ~jnp.isfinite(sig_p) | (xabs_p > bound)) & real  # (Gp, B)
         before = jnp.cumsum(bad, axis=0) - bad == 0  # no failure in an earlier period
         ok = red.alive[None, :] & before & ~bad  # alive at this period's end
@@ -965,7 +1035,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         red_p = {}
         if npl:  # as the tracking errors: over real periods, zero for a diverged seed
             o2 = 2 * nt + 2
-            psq, pmx = st[:, o2:o2 + npl], st[:, o2 + npl:o2 + 2 * npl]  # (Gp, n_platform, B)
+            psq, pmx = st_[:, o2:o2 + npl], st_[:, o2 + npl:o2 + 2 * npl]  # (Gp, n_platform, B)
             red_p = dict(
                 plat_sq=jnp.where(alive, red.plat_sq + jnp.sum(jnp.where(real[..., None], psq, 0.0), axis=0), 0.0),
                 plat_max=jnp.where(alive, jnp.maximum(red.plat_max, jnp.max(jnp.where(real[..., None], pmx, 0.0), axis=0)),
@@ -1118,4 +1188,5 @@ def kernel_static(lay: Layout, sys: DiscreteSystem, *, omega, dt: float, bound: 
                         kappa=float(clip_variance(clip)), clip=float(clip), records=bool(records),
                         block=step_block(lay.period), groups=delay_groups(lay, sys.n_wf, sys.n_rf), tile=tile,
                         mesh=mesh, cue_records=bool(cue_records), welch=welch, platform=bool(platform),
+                        platform_lines=platform_lines(lay, sys) if platform else None,
                         remat=bool(remat), progress=bool(progress))
