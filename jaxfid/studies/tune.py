@@ -494,6 +494,18 @@ def _gradient_limits(spec: TuneSpec, params: dict, seeds, limits) -> tuple:
     return float(res.value), g, out
 
 
+def _optimiser(method: str, learning_rate: float):
+    """The optax transformation of ``[optimiser] method``: adam, or the L-BFGS direction
+    scaled by the learning rate (both descents use it)."""
+    import optax
+
+    if method == "adam":
+        return optax.adam(learning_rate)
+    if method == "lbfgs":
+        return optax.chain(optax.scale_by_lbfgs(), optax.scale(-learning_rate))
+    raise TuneError(f"optimiser.method: expected one of {list(METHODS)}, got {method!r}")
+
+
 def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: str = "adam",
                        learning_rate: float = 0.1, iterations: int = 10, tolerance: float = 1e-4,
                        progress=None) -> dict:
@@ -525,7 +537,6 @@ def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: 
     it back).  Returns ``descend``'s keys, ``multipliers`` and ``feasible_found``.
     """
     import jax
-    import optax
 
     names = list(x0)
     lo = np.array([bounds[n][0] for n in names])
@@ -534,12 +545,7 @@ def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: 
     to_x = lambda z: {n: float(v) for n, v in zip(names, lo + np.clip(z, 0.0, 1.0) * (hi - lo))}
     z = (np.array([x0[n] for n in names]) - lo) / scale
     say = progress or (lambda s: None)
-    if method == "adam":
-        opt = optax.adam(learning_rate)
-    elif method == "lbfgs":
-        opt = optax.chain(optax.scale_by_lbfgs(), optax.scale(-learning_rate))
-    else:
-        raise TuneError(f"optimiser.method: expected one of {list(METHODS)}, got {method!r}")
+    opt = _optimiser(method, learning_rate)
     from scipy.optimize import nnls
 
     state = opt.init(np.asarray(z))
@@ -643,8 +649,6 @@ def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "
     point towards which an infeasible start is moved.  Works on the parameters scaled to
     [0, 1] by their bounds.  Returns ``{"x", "value", "iterates", "start", "restored"}``.
     """
-    import optax
-
     names = list(x0)
     lo = np.array([bounds[n][0] for n in names])
     hi = np.array([bounds[n][1] for n in names])
@@ -670,12 +674,7 @@ def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "
         restored = {"fraction_towards_corner": b, "corner": to_x(zc), "point": to_x(z)}
         say(f"  start infeasible: moved {b:.3f} of the way to the least-motion corner")
     scale = hi - lo
-    if method == "adam":
-        opt = optax.adam(learning_rate)
-    elif method == "lbfgs":
-        opt = optax.chain(optax.scale_by_lbfgs(), optax.scale(-learning_rate))
-    else:
-        raise TuneError(f"optimiser.method: expected one of {list(METHODS)}, got {method!r}")
+    opt = _optimiser(method, learning_rate)
     import jax
 
     state = opt.init(np.asarray(z))
