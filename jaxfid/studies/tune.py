@@ -376,6 +376,20 @@ def resolve_tune(raw: dict, *, where: str = "tune") -> TuneSpec:
 
 
 # -- evaluation by simulation -----------------------------------------------------------------
+def _limit_values(limits, row: dict, where: str) -> dict:
+    """``{limit name: value}`` of each limit's statistic in a platform row
+    (:func:`jaxfid.estimate.platform.platform_row`); one that is not available is an error
+    naming its key."""
+    vals = {}
+    for lm in limits:
+        v = row[f"platform_{lm.channel}_{lm.quantity}_{lm.stat}"]
+        if v is None:
+            raise TuneError(f"{lm.key}: the {lm.name} excursion {where} is not available (no washout of that "
+                            f"order, docs/tasks.md, or every seed diverged)")
+        vals[lm.name] = float(v)
+    return vals
+
+
 def evaluate_point(spec: TuneSpec, params: dict, seeds, *, records: bool = False, limits=None) -> dict:
     """Simulate the configuration at ``params`` on ``seeds`` (with its nominal and the
     independent nominal): the metric, its noise floor, each limit's value and whether it
@@ -389,13 +403,9 @@ def evaluate_point(spec: TuneSpec, params: dict, seeds, *, records: bool = False
     s, r = evaluate(cfg, np.asarray(seeds), records=records, platform=True)
     pq = config_platform(cfg)
     row = platform_row(pq, r.platform_available[0], r.platform_rms[0], r.platform_max[0], r.alive[0])
-    lim = {}
-    for lm in limits:
-        v = row[f"platform_{lm.channel}_{lm.quantity}_{lm.stat}"]
-        if v is None:
-            raise TuneError(f"{lm.key}: the {lm.name} excursion of {cfg.motion_overrides or cfg.motion} is not "
-                            f"available (no washout of that order, docs/tasks.md)")
-        lim[lm.name] = {"stat": lm.stat, "value": float(v), "limit": lm.value, "unit": lm.unit, "met": bool(v <= lm.value)}
+    vals = _limit_values(limits, row, f"of {cfg.motion_overrides or cfg.motion} at {params}")
+    lim = {lm.name: {"stat": lm.stat, "value": vals[lm.name], "limit": lm.value, "unit": lm.unit,
+                     "met": bool(vals[lm.name] <= lm.value)} for lm in limits}
     m = getattr(s, spec.metric)
     floor = s.noise_floor if spec.metric == "metric" else s.metric_paper_floor
     if s.status != "stable" or m is None or not math.isfinite(m):
@@ -418,13 +428,7 @@ def limits_at(spec: TuneSpec, params: dict, seeds, limits=None) -> tuple:
     r = simulate([cfg], np.asarray(seeds), platform=True)
     row = platform_row(config_platform(cfg), r.platform_available[0], r.platform_rms[0], r.platform_max[0],
                        r.alive[0])
-    vals = {}
-    for lm in limits:
-        v = row[f"platform_{lm.channel}_{lm.quantity}_{lm.stat}"]
-        if v is None:
-            raise TuneError(f"{lm.key}: the {lm.name} excursion at {params} is not available (no washout of that "
-                            f"order, or every seed diverged)")
-        vals[lm.name] = float(v)
+    vals = _limit_values(limits, row, f"at {params}")
     return all(vals[lm.name] <= lm.value for lm in limits), vals
 
 
