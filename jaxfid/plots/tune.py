@@ -20,6 +20,14 @@ def _plt():
     return plt
 
 
+def _save(fig, path):
+    """Write ``fig`` to ``path`` (laid out, 110 dpi), close it, return the path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def tune_figures(out_dir) -> list[Path]:
     """``tune_hqsf.png`` (each axis' ensemble HQSF before and after, with the nominal, on the
     fresh seeds), ``tune_time.png`` (time histories of one fresh seed: the tracked outputs and
@@ -50,11 +58,7 @@ def tune_figures(out_dir) -> list[Path]:
         h.grid(True, which="both", alpha=0.3)
         h.legend(fontsize=8)
     fig.suptitle(f"{doc['name']}: ensemble HQSF before and after tuning\n({runs})", fontsize=11)
-    fig.tight_layout()
-    p = out / "tune_hqsf.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / "tune_hqsf.png"))
 
     limits = doc["limits"]
     tracked = [str(x) for x in z["tracked"]]
@@ -81,11 +85,7 @@ def tune_figures(out_dir) -> list[Path]:
         h.legend(fontsize=7, loc="upper right")
     ax[-1, 0].set_xlabel("t, s")
     fig.suptitle(f"{doc['name']}: one fresh seed before and after tuning ({dur:g} s run)")
-    fig.tight_layout()
-    p = out / "tune_time.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / "tune_time.png"))
 
     its = doc["iterates"]
     fig, h = plt.subplots(figsize=(6, 3.5))
@@ -94,11 +94,7 @@ def tune_figures(out_dir) -> list[Path]:
     h.set_ylabel(f"{doc['metric']} (optimisation seeds)")
     h.set_title(f"{doc['name']}: the descent ({n_opt} seeds, {dur:g} s runs)", fontsize=10)
     h.grid(True, alpha=0.3)
-    fig.tight_layout()
-    p = out / "tune_progress.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / "tune_progress.png"))
 
     if doc.get("pareto"):
         par = doc["pareto"]
@@ -114,9 +110,5 @@ def tune_figures(out_dir) -> list[Path]:
         h.grid(True, alpha=0.3)
         h.legend(fontsize=8)
         fig.suptitle(f"{doc['name']}: Pareto front, fidelity against platform limit\n({runs})", fontsize=10)
-        fig.tight_layout()
-        p = out / "tune_pareto.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(fig, out / "tune_pareto.png"))
     return paths
