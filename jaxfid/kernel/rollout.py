@@ -1019,7 +1019,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         if wsp is None:
             y = (W1T @ S.reshape(K, nD * B)).reshape(2, rk, nD * B)
         else:  # the Welch rows in the same product (S is read once); the masked ones only for the boundaries held
-            bq, bp, nbq = xs[3]  # (nbd,), (nbd,), ()
+            bp, nbq = xs[3]  # (nbd,), ()
             Eb, bm = _welch_block_basis(wb, ib, bp, K, dtype)  # (2 nr, K), (nbd, K)
             S2 = S.reshape(K, nD * B)
 
@@ -1075,7 +1075,7 @@ def _rollout_one(st: KernelStatic, sys: DiscreteSystem, noise, inp: SharedInputs
         wp = _welch_plan(wsp, nblk, K)
         wb = (wsp, jnp.asarray(wp["cos"], dtype), jnp.asarray(wp["sin"], dtype))
         nr = wsp.n_rect
-        scan_xs = scan_xs + ((jnp.asarray(wp["bq"]), jnp.asarray(wp["bp"]), jnp.asarray(wp["count"])),
+        scan_xs = scan_xs + ((jnp.asarray(wp["bp"]), jnp.asarray(wp["count"])),
                              (jnp.asarray(wp["slot"]), jnp.asarray(wp["seg"]), jnp.asarray(wp["start_slot"])))
         sc, ss = jnp.asarray(wp["seg_cos"], dtype), jnp.asarray(wp["seg_sin"], dtype)  # (nseg, n_rect)
         # flat in the run length: the running DFT, a ring of R + 1 of its samples, the sums
