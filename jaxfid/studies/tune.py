@@ -633,8 +633,10 @@ def descend_lagrangian(evaluate, x0: dict, bounds: dict, caps: dict, *, method: 
 
 
 # -- the descent ---------------------------------------------------------------------------------
-#: a limit within this fraction of its value counts as nearly active (the step slides along it)
+#: [R] a limit within this fraction of its value counts as nearly active (the step slides along it)
 SLIDE_MARGIN = 0.05
+#: [R] a limit reported as active in ``tune.json`` at the end: its value at least this fraction of it
+ACTIVE_FRACTION = 0.9
 
 
 def descend(value_and_grad, feasible, x0: dict, bounds: dict, *, method: str = "adam", learning_rate: float = 0.1,
@@ -902,7 +904,7 @@ def run_tune(spec, out_dir, *, progress=None) -> dict:
                         "improvement": e0["metric"] - e1["metric"],
                         "improvement_over_three_noise_floors": None if floor is None else
                         bool(e0["metric"] - e1["metric"] > 3 * floor),
-                        "active_limits": [n for n, v in e1["limits"].items() if v["value"] >= 0.9 * v["limit"]]},
+                        "active_limits": [n for n, v in e1["limits"].items() if v["value"] >= ACTIVE_FRACTION * v["limit"]]},
         "filters": {"start": _shorthand(spec.base), "end": _shorthand(tuned)},
         "config": config_to_dict(tuned), "base_config": config_to_dict(spec.base), "versions": versions(),
     }
