@@ -375,7 +375,10 @@ def test_loop_margins_equal_python_controls(name, task_paths):
             assert wgc[i] == pytest.approx(r["crossover_rad_s"], rel=1e-6), where
             assert pm[i] == pytest.approx(r["phase_margin_deg"], abs=1e-3), where
         if r["gain_margin_db"] is not None:
-            above = [(w, g) for w, g in zip(wpc, gm) if np.isfinite(w) and
+            # w > 0: python-control 0.10.2 lists w = 0 as a phase crossing where L(0) is 0 (a
+            # washout's zero: gm 7.7e12 on ks_washout's motion loop) or infinite (an integrator),
+            # where the phase is undefined; the report's margin is the first real crossing
+            above = [(w, g) for w, g in zip(wpc, gm) if np.isfinite(w) and w > 0 and
                      (r["crossover_rad_s"] is None or w > r["crossover_rad_s"])]
             w, g = min(above)
             assert 20 * np.log10(g) == pytest.approx(r["gain_margin_db"], abs=1e-3), where
