@@ -7,7 +7,11 @@ Runs ``jaxfid reproduce --seeds N --no-figures`` in this process on a fresh outp
 (no cached chunks): 14 configurations and the independent nominal ensemble, the metric,
 both stability verdicts and the files.  Reports the wall time including compilation, the
 compile time alone (jax's own trace, lowering and backend-compile durations), and the
-process's peak resident memory.  The last line of output is one JSON object.
+process's peak resident memory.  The job's modules are imported before the timer starts
+(``import_s``, reported apart), as the eager CLI of the previous main (5e2408d) was when
+this benchmark imported it, so the two time the same work.  The persistent compilation
+cache is used as configured (``JAXFID_CACHE_DIR=off`` for a cold compile on every run).
+The last line of output is one JSON object.
 """
 
 from __future__ import annotations
@@ -43,6 +47,12 @@ def main():
 
     from jaxfid.cli import main as cli
 
+    t_imp = time.perf_counter()  # the job's modules, imported outside the timed region (as 5e2408d's eager
+    import jaxfid.estimate.paper_metric  # noqa: F401   CLI did when this benchmark imported it): the lazy CLI
+    import jaxfid.estimate.stability  # noqa: F401      (issue 27 item 1) imports them on the first call, and
+    import jaxfid.studies.engine  # noqa: F401          an A/B against the old main would count their 1.5-2.5 s
+    import jaxfid.studies.table3  # noqa: F401          (control, scipy.signal) against this one only
+    import_s = time.perf_counter() - t_imp
     load0 = os.getloadavg()[0]
     c0 = compile_seconds()
     out = tempfile.mkdtemp(prefix="jaxfid_bench_t3_")
@@ -65,11 +75,11 @@ def main():
         timing = json.load(f)["timing"]
     print(f"table 3 job: {seeds} seeds per configuration, {a.dtype}, {jax.device_count()} {jax.default_backend()} "
           f"device(s); wall {wall:.1f} s (compile {compile_s:.1f} s, simulate {timing.get('wall_s', float('nan')):.1f} s), "
-          f"peak RSS {peak:.0f} MB, load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; exit {rc}", file=sys.stderr)
+          f"peak RSS {peak:.0f} MB (imports before the timer {import_s:.1f} s), load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; exit {rc}", file=sys.stderr)
     line = {"wall_s": wall, "compile_s": compile_s, "peak_rss_mb": peak, "seeds": seeds, "dtype": a.dtype,
             "devices": jax.device_count(), "simulate_s": timing.get("wall_s"),
             "chunks": timing.get("chunks_computed"), "duration_s": a.duration,
-            "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick), "metric_paper": not a.no_metric_paper}
+            "import_s": import_s, "load": max(load0, os.getloadavg()[0]), "quick": bool(a.quick), "metric_paper": not a.no_metric_paper}
     print(json.dumps(line, default=float))
     return rc
 
