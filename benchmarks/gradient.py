@@ -2,7 +2,7 @@
 units of one forward evaluation, forward and reverse mode, and peak memory.
 
     python benchmarks/gradient.py             # configuration 2, 256 seeds, 60 s, every continuous parameter
-    python benchmarks/gradient.py --quick     # CI smoke: 16 seeds, 12 s runs, two parameters, one process
+    python benchmarks/gradient.py --quick     # CI smoke: 4 seeds, 12 s runs, five parameters, one process, one device
 
 Each mode runs in a fresh process (``--child value|forward|reverse``) so that each reports
 its own peak resident memory (``VmHWM`` of ``/proc/self/status``, as tests/test_memory.py
@@ -32,7 +32,7 @@ HERE = os.path.abspath(__file__)
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="CI smoke: 16 seeds, 12 s runs, two parameters, one process")
+    ap.add_argument("--quick", action="store_true", help="CI smoke: 4 seeds, 12 s runs, five parameters, one process, one device")
     ap.add_argument("--seeds", type=int, default=256)
     ap.add_argument("--config", default="2", help="Table 3 configuration (default 2: small motion)")
     ap.add_argument("--duration", type=float, default=None, help="run length, s (default the configuration's 60 s)")
@@ -114,9 +114,10 @@ def main(argv=None) -> int:
     a = parse(argv)
     if a.child:
         return child(a)
-    if a.quick:
-        a.seeds, a.duration, a.repeats = 16, 12.0, 1
-        a.params = a.params or "motion_gain_vertical,dvar_phi_e"
+    if a.quick:  # tests/test_gradient.py's problem (its programs come from the compilation cache in CI)
+        a.seeds, a.duration, a.repeats = 4, 12.0, 1
+        a.devices = 1 if a.devices is None else a.devices
+        a.params = a.params or "motion_gain_vertical,motion_break_roll,motion_zeta_lateral,dvar_phi_e,w_f"
     load0 = os.getloadavg()[0]
     res = {}
     if a.quick:  # one process: the peak is the running high-water mark after each mode

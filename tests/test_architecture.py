@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from hang import HANG_S
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "jaxfid"
@@ -124,7 +125,7 @@ print(json.dumps({"same": before == after,
 def _snapshot(extra: str) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_", "JAXFID_"))}
     out = subprocess.run([sys.executable, "-c", _SNAPSHOT % extra], capture_output=True, text=True, env=env,
-                         cwd=ROOT, timeout=300)
+                         cwd=ROOT, timeout=HANG_S)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -167,7 +168,7 @@ except ValueError as e:
 print(json.dumps({"did": did, "raised": raised}))
 """
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_", "JAXFID_"))}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=HANG_S)
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout.strip().splitlines()[-1])
     assert d["raised"] and d["did"]["x64"] is False and d["did"]["compile_listener"] is True

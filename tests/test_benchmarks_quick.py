@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from hang import HANG_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -21,7 +22,7 @@ def test_benchmark_quick_ends_with_json(script, keys):
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     p = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", script), "--quick"], capture_output=True,
-                       text=True, env=env, cwd=ROOT, timeout=240)
+                       text=True, env=env, cwd=ROOT, timeout=HANG_S)
     assert p.returncode == 0, p.stderr[-3000:]
     line = json.loads(p.stdout.strip().splitlines()[-1])
     assert keys <= set(line), line

@@ -11,6 +11,7 @@ import pytest
 from jaxfid import runtime
 from jaxfid.config import table3_config
 from jaxfid.studies.engine import simulate
+from hang import HANG_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -52,7 +53,7 @@ def test_cpu_codegen_flags_change_no_number(tmp_path):
     env["JAXFID_XLA_FLAGS"] = "0"
     out = tmp_path / "default_emitters.npz"
     p = subprocess.run([sys.executable, "-c", CODEGEN_SCRIPT, str(out)], capture_output=True, text=True, env=env,
-                       cwd=ROOT, timeout=300)
+                       cwd=ROOT, timeout=HANG_S)
     assert p.returncode == 0, p.stderr[-3000:]
     ref = np.load(out)
     r = simulate([table3_config("1", duration=3.0)], np.arange(8))

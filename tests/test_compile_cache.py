@@ -101,31 +101,39 @@ def test_cached_run_does_not_report_saved_time_as_compile_time(runs):
     assert m["compile_s"] == pytest.approx(m["core_s"], rel=1e-9, abs=1e-9)
 
 
-@pytest.mark.parametrize("damage", ["flip", "truncate", "foreign"])
-def test_damaged_entries_cost_a_recompile_not_a_wrong_number(runs, damage):
+DAMAGES = ("flip", "truncate", "foreign")
+
+
+def test_damaged_entries_cost_a_recompile_not_a_wrong_number(runs):
+    """Every entry of a copy of the warm cache damaged, one of the three kinds per entry in
+    turn (so each kind is met, in one child run instead of three): bytes flipped in the
+    middle of the compressed executable, the entry truncated to a third, or another
+    program's valid entry under this key (the foreign ones rotated among themselves)."""
     tmp, cache, ref, _, _ = runs
-    folder = tmp / f"cache_{damage}"
+    folder = tmp / "cache_damaged"
     import shutil
 
     shutil.copytree(cache, folder)
     files = _entries(folder)
-    blobs = [f.read_bytes() for f in files]
-    for i, f in enumerate(files):
-        b = bytearray(blobs[i])
-        if damage == "flip":  # bytes flipped in the middle of the compressed executable
-            for j in range(len(b) // 2, len(b) // 2 + 64):
-                b[j] ^= 0xA5
-        elif damage == "truncate":
-            b = b[: len(b) // 3]
-        else:  # another program's entry under this key: the entries rotated (a valid entry, the wrong program)
-            assert len(files) >= 2
-            b = bytearray(blobs[(i + 1) % len(files)])
-        f.write_bytes(bytes(b))
-    meta, arrays, err = _run(tmp, f"damaged_{damage}", folder)
+    assert len(files) >= 2 * len(DAMAGES), len(files)  # each kind at least twice: a rotation needs two
+    kinds = {d: [f for i, f in enumerate(files) if DAMAGES[i % len(DAMAGES)] == d] for d in DAMAGES}
+    blobs = {f: f.read_bytes() for f in files}
+    for damage, group in kinds.items():
+        for i, f in enumerate(group):
+            b = bytearray(blobs[f])
+            if damage == "flip":
+                for j in range(len(b) // 2, len(b) // 2 + 64):
+                    b[j] ^= 0xA5
+            elif damage == "truncate":
+                b = b[: len(b) // 3]
+            else:  # a valid entry, the wrong program
+                b = bytearray(blobs[group[(i + 1) % len(group)]])
+            f.write_bytes(bytes(b))
+    meta, arrays, err = _run(tmp, "damaged", folder)
     assert meta["hits"] == 0, meta  # nothing damaged was loaded
     assert "corrupt or not this program's" in err
     _same(ref[1], arrays)
-    again = _run(tmp, f"again_{damage}", folder)  # the entries were rewritten by the recompile
+    again = _run(tmp, "again", folder)  # the entries were rewritten by the recompile
     assert again[0]["hits"] >= 1
     _same(ref[1], again[1])
 

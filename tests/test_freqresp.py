@@ -134,9 +134,10 @@ def per_frequency(monkeypatch):
 
 
 #: (task, switches, del_m, del_v): the paper's task with delays and the literal heave
-#: reading, the OH-6A (solved outer gains), the Nieuwenhuizen K/s^2 task (a zero loop)
-CASES = [("bo105_hover", (("heave_yfs", "literal"),), 0.05, 0.1), ("oh6a_hover", (), 0.0, 0.0),
-         ("nieuwenhuizen2008_ks2", (), 0.0, 0.0)]
+#: reading, the Nieuwenhuizen K/s^2 task (a zero loop).  The OH-6A (solved outer gains) is
+#: left to test_solved_gains_bit_for_bit: its report through the per-frequency path took
+#: 14.5 s of CI (issue 27 item 8) for no path the other two do not take
+CASES = [("bo105_hover", (("heave_yfs", "literal"),), 0.05, 0.1), ("nieuwenhuizen2008_ks2", (), 0.0, 0.0)]
 
 
 @pytest.mark.parametrize("name,sw,dm,dv", CASES, ids=[c[0] for c in CASES])

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from jaxfid.cli import main
+from hang import HANG_S
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -108,10 +109,10 @@ def test_item8_truncated_chunk_is_recomputed_and_interrupt_is_clean(tmp_path, ca
                              "--out", str(out2)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.monotonic()
     while not (out2 / "study.toml").exists():
-        assert proc.poll() is None and time.monotonic() - t0 < 120
+        assert proc.poll() is None and time.monotonic() - t0 < HANG_S
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
-    err = proc.communicate(timeout=120)[1].decode()
+    err = proc.communicate(timeout=HANG_S)[1].decode()
     assert proc.returncode in (130, 0), err
     assert "Traceback" not in err, err[-2000:]
     if proc.returncode == 130:
@@ -211,7 +212,7 @@ def test_reproduce_killed_resumes_to_identical_csv(tmp_path, capsys):
     t0 = time.monotonic()
     while not any((out / "chunks").glob("*-s*.npz")) if (out / "chunks").is_dir() else True:
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-        assert time.monotonic() - t0 < 120
+        assert time.monotonic() - t0 < HANG_S
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -230,7 +231,7 @@ def test_sweep_on_two_devices_equals_one(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_"))}
     for n in (1, 2):
         p = subprocess.run([sys.executable, "-m", "jaxfid.cli", "sweep", str(study), "--out", str(tmp_path / f"d{n}"),
-                            "--devices", str(n)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+                            "--devices", str(n)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=HANG_S)
         assert p.returncode == 0, p.stderr[-2000:]
     assert (tmp_path / "d1" / "results.csv").read_bytes() == (tmp_path / "d2" / "results.csv").read_bytes()
     assert np.array_equal(np.load(tmp_path / "d1" / "results.npz")["hqsf"], np.load(tmp_path / "d2" / "results.npz")["hqsf"],

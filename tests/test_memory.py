@@ -17,6 +17,7 @@ import json
 import os
 import subprocess
 import sys
+from hang import HANG_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -50,7 +51,7 @@ def _run(tmp_path, duration: float, seeds: int) -> dict:
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     p = subprocess.run([sys.executable, "-c", CHILD, str(cfg), str(seeds), str(tmp_path / f"o{duration:g}_{seeds}")],
-                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=HANG_S)
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["rc"] == 0

@@ -18,6 +18,7 @@ import pytest
 
 from jaxfid.cli import main
 from jaxfid.studies import lock as lk
+from hang import HANG_S
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -76,7 +77,7 @@ def test_heartbeat_touches_the_lock(tmp_path, monkeypatch):
         os.utime(p, (old, old))
         t0 = time.monotonic()
         while p.stat().st_mtime < old + 500:  # the holder's thread touched it again
-            assert time.monotonic() - t0 < 600
+            assert time.monotonic() - t0 < HANG_S
             time.sleep(0.02)
 
 

@@ -21,6 +21,7 @@ from jaxfid.discrete import build_discrete
 from jaxfid.kernel import sharding
 from jaxfid.kernel.rollout import dft_basis, rollout
 from jaxfid.studies.engine import CHUNK_BUDGET_BYTES, auto_chunk, dft_store_dtype, memory_estimate, memory_note, simulate
+from hang import HANG_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -129,7 +130,7 @@ def test_sharded_equals_unsharded():
     products are the same)."""
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
-    p = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    p = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT, timeout=HANG_S)
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["devices"] == [2, 1], out

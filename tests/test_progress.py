@@ -9,8 +9,10 @@ run's length.  A second run with 4 seeds per tile checks the tiled count.
 """
 
 import math
+import warnings
 
 import numpy as np
+
 import pytest
 
 from jaxfid.config import table3_config
@@ -94,9 +96,12 @@ def test_evaluate_progress_is_quiet_by_default_and_host_side(capsys):
 def test_gradient_reports_each_pass(capsys):
     from jaxfid.studies.gradient import metric_and_gradient
 
-    cfg = table3_config("2", duration=6.0)
+    from test_gradient import CFG, PARAMS, SEEDS  # test_gradient's problem: its compiled programs (the cache)
+
     seen = []
-    metric_and_gradient(cfg, ["w_f", "del_v"], 4, progress=lambda d, t: seen.append((d, t)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a 12 s run: the metric's resolution warning
+        metric_and_gradient(CFG, PARAMS + ["del_v"], SEEDS, progress=lambda d, t: seen.append((d, t)))
     # by hand: the nominal's run, the forward pass, three runs for del_v (k, k + 1, k - 1)
     assert seen == [(k, 5) for k in range(1, 6)]
 

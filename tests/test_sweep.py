@@ -14,6 +14,7 @@ import pytest
 from jaxfid.plots.sweep import plot_study
 from jaxfid.studies.study import load_study, mirror_comparison, read_results, resolve_study, study_toml
 from jaxfid.studies.study import run_study as run_sweep
+from hang import HANG_S
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,7 +76,7 @@ def _kill_after_first_chunk(study, out, *, delay: float, extra: float = 0.0):
     chunks = out / "chunks"
     while not (chunks.is_dir() and any(chunks.glob("g*-s*.npz"))):
         assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() - t0 < 120, "no chunk written within 120 s"
+        assert time.monotonic() - t0 < HANG_S, "no chunk written: the child hung"
         time.sleep(0.01)
     time.sleep(extra)
     proc.send_signal(signal.SIGKILL)
@@ -301,7 +302,7 @@ def test_two_processes_give_the_same_results(tiny_run, tmp_path):
                      "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)]
     procs = [subprocess.Popen(cmd(i), env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
              for i in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
+    outs = [p.communicate(timeout=HANG_S) for p in procs]
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0, e.decode()[-3000:]
     log1 = outs[1][1].decode()

@@ -41,8 +41,8 @@ import numpy as np
 from ..config import BAND, METRIC_OMEGA, validate_pairing
 from .metric import bootstrap_ci, fidelity_metric
 
-__all__ = ["PAPER_KEYS", "MIN_COMMAND_SHARE", "command_share", "metric_paper_validity", "welch_hqsf", "interp_matrix", "per_seed_paper_metric", "metric_paper",
-           "metric_paper_from_result"]
+__all__ = ["PAPER_KEYS", "MIN_COMMAND_SHARE", "command_share", "command_shares", "metric_paper_validity", "welch_hqsf", "interp_matrix", "per_seed_paper_metric", "metric_paper",
+           "metric_paper_from_result", "paper_floor", "paper_floor_from_result"]
 
 #: the keys of :func:`metric_paper`, in table3.csv column order
 PAPER_KEYS = ("metric_paper", "metric_paper_p05", "metric_paper_p95", "metric_paper_ci_low", "metric_paper_ci_high",
@@ -61,6 +61,8 @@ PAPER_KEYS = ("metric_paper", "metric_paper_p05", "metric_paper_p95", "metric_pa
 #: first or last ~2.8 s for 10 s segments on 60 s (w(t)^2 < 0.5 x 0.6875), e.g. a pulse
 #: at t = 1 s (g = 0.013).  The paper's task: 0.93 (roll), 0.78 (heave) on its nominal.
 MIN_COMMAND_SHARE = 0.5
+
+_UNSET = object()  # floor not given: computed
 
 
 @functools.lru_cache(maxsize=8)
@@ -120,33 +122,48 @@ def command_share(c, dt: float, segment: int, noverlap: int, n_bins: int, *, win
     return float(np.trapezoid((I @ P)[m], om[m]) / q) if q > 0 else float("nan")
 
 
-def metric_paper_validity(cfg, welch, *, nominal=None, band=None, omega=None) -> dict:
-    """Whether ``metric_paper`` is valid for configuration ``cfg`` (and its ``nominal``,
-    whose records it is compared with): each metric axis' :func:`command_share` of the
-    noise-free command (:func:`jaxfid.estimate.hqsf.analytic_command`) under the Welch
-    options ``welch`` (:class:`jaxfid.config.WelchOptions`).
-
-    Returns ``{'share': the smallest over the averaged axes of cfg and nominal,
-    'share_by_axis': {axis: cfg's}, 'nominal_share_by_axis': {...}, 'min_share':
-    MIN_COMMAND_SHARE, 'valid': bool, 'reason': None or one line}``."""
+def command_shares(cfg, welch, *, band=None, omega=None) -> dict:
+    """``{axis: command_share}`` of each metric axis' noise-free command of ``cfg``
+    (:func:`jaxfid.estimate.hqsf.analytic_command`) under the Welch options ``welch``
+    (:class:`jaxfid.config.WelchOptions`), on the task's metric grid unless ``band`` /
+    ``omega`` are given."""
     from ..kernel.rollout import welch_spec
     from .hqsf import analytic_command
     from .metric import metric_grid
 
-    task = cfg.task_model()
-    om0, bd0 = metric_grid(task)
+    om0, bd0 = metric_grid(cfg.task_model())
     om = om0 if omega is None else np.asarray(omega, float)
     bd = bd0 if band is None else tuple(band)
+    M, nov, _ = welch.steps(cfg.dt, cfg.duration)
+    sp = welch_spec(M, nov, welch.window, start=0, steps=int(round(cfg.duration / cfg.dt)), dt=cfg.dt, top=float(bd[1]))
+    return {a: command_share(x, cfg.dt, M, nov, sp.n_bins, window=welch.window, omega=om, band=bd)
+            for a, x in analytic_command(cfg).items()}
+
+
+def metric_paper_validity(cfg, welch, *, nominal=None, band=None, omega=None, nominal_shares: dict | None = None) -> dict:
+    """Whether ``metric_paper`` is valid for configuration ``cfg`` (and its ``nominal``,
+    whose records it is compared with): each metric axis' :func:`command_share` of the
+    noise-free command (:func:`jaxfid.estimate.hqsf.analytic_command`) under the Welch
+    options ``welch`` (:class:`jaxfid.config.WelchOptions`).  ``nominal_shares``: the
+    nominal's :func:`command_shares`, when already computed (a study's configurations share
+    one nominal).
+
+    Returns ``{'share': the smallest over the averaged axes of cfg and nominal,
+    'share_by_axis': {axis: cfg's}, 'nominal_share_by_axis': {...}, 'min_share':
+    MIN_COMMAND_SHARE, 'valid': bool, 'reason': None or one line}``."""
+    from .metric import metric_grid
+
+    task = cfg.task_model()
+    om0, bd0 = metric_grid(task)  # the configuration's grid for both (its nominal flies the same task)
+    omega = om0 if omega is None else omega
+    band = bd0 if band is None else band
     out = {"min_share": MIN_COMMAND_SHARE}
     worst = None
     for key, c in (("share_by_axis", cfg), ("nominal_share_by_axis", nominal)):
         if c is None:
             continue
-        M, nov, _ = welch.steps(c.dt, c.duration)
-        sp = welch_spec(M, nov, welch.window, start=0, steps=int(round(c.duration / c.dt)), dt=c.dt, top=float(bd[1]))
-        recs = analytic_command(c)
-        sh = {a: command_share(x, c.dt, M, nov, sp.n_bins, window=welch.window, omega=om, band=bd)
-              for a, x in recs.items()}
+        sh = (nominal_shares if c is nominal and nominal_shares is not None
+              else command_shares(c, welch, band=band, omega=omega))
         out[key] = sh
         for a in task.metric_average:
             v = sh[a]
@@ -201,7 +218,8 @@ def _summary(v: np.ndarray, n_boot: int, seed: int) -> tuple:
 
 
 def metric_paper(cu, cc, alive, cu_nom, cc_nom, alive_nom, cu_ind, cc_ind, alive_ind, welch_omega, *,
-                 pairing: str = "paired", omega=METRIC_OMEGA, band=BAND, n_boot: int = 2000, seed: int = 0) -> dict:
+                 pairing: str = "paired", omega=METRIC_OMEGA, band=BAND, n_boot: int = 2000, seed: int = 0,
+                 floor=_UNSET) -> dict:
     """``metric_paper`` of one configuration (see the module docstring).
 
     Parameters
@@ -225,21 +243,30 @@ def metric_paper(cu, cc, alive, cu_nom, cc_nom, alive_nom, cu_ind, cc_ind, alive
     dict with exactly the keys ``PAPER_KEYS``: the median over seeds, its 5th and 95th
     percentiles, a bootstrap 95% interval of the median (2000 resamples, RNG seed 0), the
     number of seeds used, the floor (the nominal against the independent ensemble; the
-    paired nominal against itself is 0 by construction).  With no usable seed, every
-    value but the count is None.
+    paired nominal against itself is 0 by construction; ``floor``: that value when already
+    computed, :func:`paper_floor`).  With no usable seed, every value but the count is None.
     """
     validate_pairing(pairing)
     ref = (cu_nom, cc_nom, alive_nom) if pairing == "paired" else (cu_ind, cc_ind, alive_ind)
     v = per_seed_paper_metric(cu, cc, alive, *ref, welch_omega, omega=omega, band=band)
+    if floor is _UNSET:
+        floor = paper_floor(cu_nom, cc_nom, alive_nom, cu_ind, cc_ind, alive_ind, welch_omega, omega=omega, band=band)
+    med, p05, p95, lo, hi, n = _summary(v, n_boot, seed)
+    return dict(zip(PAPER_KEYS, (med, p05, p95, lo, hi, n, floor)))
+
+
+def paper_floor(cu_nom, cc_nom, alive_nom, cu_ind, cc_ind, alive_ind, welch_omega, *, omega=METRIC_OMEGA,
+                band=BAND) -> float | None:
+    """``metric_paper_floor``: the median over seeds of the nominal's record k against the
+    independent nominal ensemble's record k (None with no usable seed)."""
     fl = per_seed_paper_metric(cu_nom, cc_nom, alive_nom, cu_ind, cc_ind, alive_ind, welch_omega, omega=omega,
                                band=band)
-    med, p05, p95, lo, hi, n = _summary(v, n_boot, seed)
     fv = fl[np.isfinite(fl)]
-    return dict(zip(PAPER_KEYS, (med, p05, p95, lo, hi, n, float(np.median(fv)) if fv.size else None)))
+    return float(np.median(fv)) if fv.size else None
 
 
 def metric_paper_from_result(result, index: int, nominal_index: int, nominal_B_index: int, *,
-                             pairing: str = "paired", alive=None, band=BAND, omega=METRIC_OMEGA) -> dict:
+                             pairing: str = "paired", alive=None, band=BAND, omega=METRIC_OMEGA, floor=_UNSET) -> dict:
     """:func:`metric_paper` of configuration ``index`` of a ``RolloutResult`` run with
     ``welch=`` (the nominal at ``nominal_index`` on the same seeds, the independent nominal
     ensemble at ``nominal_B_index``); ``alive`` overrides the configuration's records to use
@@ -251,4 +278,12 @@ def metric_paper_from_result(result, index: int, nominal_index: int, nominal_B_i
     i0, iB = nominal_index, nominal_B_index
     return metric_paper(r.welch_cu[index], r.welch_cc[index], a, r.welch_cu[i0], r.welch_cc[i0], r.alive[i0],
                         r.welch_cu[iB], r.welch_cc[iB], r.alive[iB], r.welch_omega, pairing=pairing, omega=omega,
-                        band=band)
+                        band=band, floor=floor)
+
+
+def paper_floor_from_result(result, nominal_index: int, nominal_B_index: int, *, band=BAND, omega=METRIC_OMEGA):
+    """:func:`paper_floor` of a ``RolloutResult`` run with ``welch=`` (the nominal at
+    ``nominal_index``, the independent nominal ensemble at ``nominal_B_index``)."""
+    r, i0, iB = result, nominal_index, nominal_B_index
+    return paper_floor(r.welch_cu[i0], r.welch_cc[i0], r.alive[i0], r.welch_cu[iB], r.welch_cc[iB], r.alive[iB],
+                       r.welch_omega, omega=omega, band=band)

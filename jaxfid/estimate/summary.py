@@ -11,7 +11,7 @@ import numpy as np
 
 from ..config import BAND
 from .metric import bootstrap_ci, ensemble_metric, per_record_metric
-from .paper_metric import PAPER_KEYS, metric_paper_from_result, metric_paper_validity
+from .paper_metric import PAPER_KEYS, command_shares, metric_paper_from_result, metric_paper_validity, paper_floor_from_result
 from .stability import combined_status, linear_verdict, simulated_verdict
 
 __all__ = ["ConfigSummary", "SUMMARY_KEYS", "summary_keys", "summarize", "rms_column"]
@@ -167,6 +167,7 @@ def summarize(result, indices, nominal_index: int, nominal_B_index: int, band=BA
     kw = dict(axes=axes, average=avg)
     pr_floor = per_record_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band, average=avg)
     floor = ensemble_metric(r.C[i0], r.U[i0], r.alive[i0], r.C[iB], r.U[iB], r.alive[iB], om, band, **kw)["metric"]
+    paper_nominal = {}  # the nominal's metric_paper floor and command shares: once, not once per configuration
     out = []
     for i in indices:
         cfg = r.configs[i]
@@ -190,8 +191,13 @@ def summarize(result, indices, nominal_index: int, nominal_B_index: int, band=BA
                        metric_mean=float(np.nanmean(pr)), metric_ci_low=lo, metric_ci_high=hi, hqsf=em["hqsf"])
             row.update(metric_analytic=_analytic(cfg, r.configs[i0], om, band))
             if welch:
-                row.update(metric_paper_from_result(r, i, i0, iB, pairing=pairing, alive=ok, band=band, omega=om))
-                v = metric_paper_validity(cfg, _welch_options(r), nominal=r.configs[i0], band=band, omega=om)
+                if not paper_nominal:
+                    paper_nominal.update(floor=paper_floor_from_result(r, i0, iB, band=band, omega=om),
+                                         shares=command_shares(r.configs[i0], _welch_options(r), band=band, omega=om))
+                row.update(metric_paper_from_result(r, i, i0, iB, pairing=pairing, alive=ok, band=band, omega=om,
+                                                    floor=paper_nominal["floor"]))
+                v = metric_paper_validity(cfg, _welch_options(r), nominal=r.configs[i0], band=band, omega=om,
+                                          nominal_shares=paper_nominal["shares"])
                 row["metric_paper_share"] = v["share"]
                 if not v["valid"]:
                     if force_metric_paper:
