@@ -24,8 +24,9 @@ CODEGEN_SCRIPT = textwrap.dedent("""
     assert "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""), os.environ.get("XLA_FLAGS")
     from jaxfid.config import table3_config
     from jaxfid.studies.engine import simulate
-    r = simulate([table3_config("1", duration=3.0)], np.arange(8))
-    np.savez(sys.argv[1], C=r.C, U=r.U, rms_err=r.rms_err, env=r.env, alive=r.alive)
+    r = simulate([table3_config("1", duration=3.0)], np.arange(8), welch=1.0)
+    np.savez(sys.argv[1], C=r.C, U=r.U, rms_err=r.rms_err, env=r.env, alive=r.alive, welch_cu=r.welch_cu,
+             welch_cc=r.welch_cc)
 """)
 
 
@@ -40,7 +41,9 @@ def test_cpu_codegen_flags_change_no_number(tmp_path):
     """This process runs with XLA CPU's loop emitters (``jaxfid.runtime.CPU_XLA_FLAGS``,
     added by ``configure`` in tests/conftest.py: checked, not assumed); XLA's default
     emitters, in a fresh interpreter with ``JAXFID_XLA_FLAGS=0`` (checked there to have
-    added nothing), give the same results bit for bit (reference: that run)."""
+    added nothing), give the same results bit for bit, Welch spectra included (reference:
+    that run).  (This test also refused LLVM optimisation level 1 for the test session, a
+    25% faster compile: its rms_err differed in the last bits.)"""
     did = runtime.configured() or {}
     in_env = all(f in os.environ.get("XLA_FLAGS", "").split() for f in runtime.CPU_XLA_FLAGS)
     # added here, or inherited from the process that started this one (pytest-xdist's workers)
@@ -56,7 +59,7 @@ def test_cpu_codegen_flags_change_no_number(tmp_path):
                        cwd=ROOT, timeout=HANG_S)
     assert p.returncode == 0, p.stderr[-3000:]
     ref = np.load(out)
-    r = simulate([table3_config("1", duration=3.0)], np.arange(8))
+    r = simulate([table3_config("1", duration=3.0)], np.arange(8), welch=1.0)
     for f in ref.files:
         assert np.array_equal(np.asarray(getattr(r, f)), ref[f]), f
 
