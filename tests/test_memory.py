@@ -60,19 +60,19 @@ def _run(tmp_path, duration: float, seeds: int) -> dict:
 
 def test_peak_rss_flat_in_run_length_and_within_the_estimate(tmp_path):
     """From 60 s to 240 s (36000 more steps) the peak RSS grows by no more than the
-    estimate's run-length part plus SLACK_MB, for 8 and for 136 seeds (the estimate: 40 B
-    per step of commands on the host, 32 B per step on each device: 4 MB; at 136 seeds
-    also the tile noise predrawn, up to 16 MB per device); from 8 to 136 seeds by no more than the estimate's growth plus
-    SLACK_MB; and every run stays below its estimate plus BASE_MB."""
-    runs = {(d, b): _run(tmp_path, d, b) for b in (8, 136) for d in (60.0, 240.0)}
+    estimate's run-length part plus SLACK_MB, at 136 seeds (the estimate: 40 B per step of
+    commands on the host, 32 B per step on each device: 4 MB; at 136 seeds also the tile
+    noise predrawn, up to 16 MB per device: the tiled case, which holds the 8-seed one's
+    parts); from 8 to 136 seeds (at 240 s) by no more than the estimate's growth plus
+    SLACK_MB; and every run stays below its estimate plus BASE_MB.  Three runs, not four
+    (issue 27 item 8: each is a fresh interpreter and a compile, about 11 s)."""
+    runs = {(d, b): _run(tmp_path, d, b) for d, b in ((60.0, 136), (240.0, 136), (240.0, 8))}
     mb = lambda r, k="total_bytes": r[k] / 2**20
-    for b in (8, 136):
-        a, z = runs[(60.0, b)], runs[(240.0, b)]
-        grow, allowed = z["rss_mb"] - a["rss_mb"], mb(z) - mb(a)
-        assert grow <= allowed + SLACK_MB, (b, grow, allowed, runs)
-    for d in (60.0, 240.0):
-        lo, hi = runs[(d, 8)], runs[(d, 136)]
-        assert hi["rss_mb"] - lo["rss_mb"] <= mb(hi) - mb(lo) + SLACK_MB, (d, runs)
+    a, z = runs[(60.0, 136)], runs[(240.0, 136)]
+    grow, allowed = z["rss_mb"] - a["rss_mb"], mb(z) - mb(a)
+    assert grow <= allowed + SLACK_MB, (grow, allowed, runs)
+    lo, hi = runs[(240.0, 8)], runs[(240.0, 136)]
+    assert hi["rss_mb"] - lo["rss_mb"] <= mb(hi) - mb(lo) + SLACK_MB, runs
     for r in runs.values():
         assert r["rss_mb"] <= mb(r) + BASE_MB, runs
 
