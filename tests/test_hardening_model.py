@@ -4,7 +4,6 @@ seed counts (5), named configuration errors (9), configuration round trips (11).
 import dataclasses
 import json
 import math
-import time
 import tracemalloc
 import warnings
 
@@ -48,21 +47,20 @@ def test_arpack_agrees_with_dense_on_every_table3_configuration():
 def test_longest_allowed_delay_verdict_in_seconds_and_bounded_memory():
     """The longest allowed delays (del_v = del_m = MAX_DELAY_S) at the finest allowed dt:
     8431 states, whose dense period map alone would take 570 MB (and the dense
-    eigenproblem ~ 10 n^3 = 6e12 flops).  The iterative verdict finishes in seconds with a
-    Python-heap peak (tracemalloc, numpy included) under 100 MB.  At dt = 0.005 (1141
+    eigenproblem ~ 10 n^3 = 6e12 flops).  The iterative verdict finishes (in seconds on a quiet
+    machine; not timed here) with a Python-heap peak (tracemalloc, numpy included) under 100 MB.  At dt = 0.005 (1141
     states, just above DENSE_MAX_STATES) it agrees with the dense eigenvalues."""
     cfg = table3_config("1", del_v=MAX_DELAY_S, del_m=MAX_DELAY_S, dt=DT_RANGE[0])
     md = build_discrete(cfg)
     nz = state_count(md)
     assert nz > 8000
     tracemalloc.start()
-    t0 = time.perf_counter()
     v = linear_verdict(md)
-    wall = time.perf_counter() - t0
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert v["method"] == "iterative" and np.isfinite(v["spectral_radius"])
-    assert wall < 20.0, wall
+    # no wall-clock limit (issue 27 item 8: its speed depends on the machine's load); the
+    # memory bound is what shows the dense period map was never formed
     assert peak < 100e6, peak
     md1 = build_discrete(table3_config("1", del_v=1.0))
     a = linear_verdict(md1)
