@@ -12,7 +12,6 @@ import math
 import warnings
 
 import numpy as np
-
 import pytest
 
 from jaxfid.config import table3_config
@@ -96,7 +95,9 @@ def test_evaluate_progress_is_quiet_by_default_and_host_side(capsys):
 def test_gradient_reports_each_pass(capsys):
     from jaxfid.studies.gradient import metric_and_gradient
 
-    from test_gradient import CFG, PARAMS, SEEDS  # test_gradient's problem: its compiled programs (the cache)
+    # test_gradient's configuration, seeds and parameters: programs of the same shapes, which the
+    # session's compilation cache can share (its forward pass compiles without remat: not that one)
+    from test_gradient import CFG, PARAMS, SEEDS
 
     seen = []
     with warnings.catch_warnings():
